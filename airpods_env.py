@@ -1,0 +1,1081 @@
+"""Dual-arm AirPods assembly in MuJoCo (paper Sec. 4, Fig. 1 `fig:task_overview`).
+
+Two 7-DoF Franka-like arms with parallel-jaw grippers assemble a charging case: the LEFT arm grasps and
+holds the case, the RIGHT arm opens the hinged lid, picks each pod from the tray and inserts it into its
+slot, closes the lid, then the LEFT arm places the case on the target pad. Eight stages, in the paper's
+order (Table `tab:main_airpods`):
+
+    1 grasp case   2 open case   3 grasp R pod   4 insert R pod
+    5 grasp L pod  6 insert L pod  7 close case  8 place case
+
+The scene is an MJCF string built in this file (`build_mjcf`); nothing is downloaded.
+
+Control choice
+--------------
+Per-arm end-effector DELTA targets -> damped-least-squares (DLS) IK -> joint position actuators.
+Why: a flow-matching policy predicts chunks of H actions (CONVENTIONS.md, shapes (B, H, A)); a 10-D,
+normalised, Cartesian action is low-dimensional, the same for both arms, and smooth over a chunk, whereas
+14 joint targets are redundant (7-DoF) and arm-specific. The gripper always points down (top-down
+grasps); only yaw is controlled, which is all the task needs. The IK runs on a scratch MjData, warm-started
+from the previous joint target, with a null-space pull to a home posture; the arm bodies are gravity
+compensated (`gravcomp=1`) so the position servos track without steady-state sag.
+
+Action (10,) float, each entry in [-1, 1]; [left arm | right arm], per arm:
+    [0:3] dx, dy, dz  of the pinch-point target, world frame, scaled by DPOS_SCALE = 0.02 m per step
+    [3]   dyaw         of the gripper yaw target, scaled by DYAW_SCALE = 0.15 rad per step
+    [4]   gripper      > 0 close, <= 0 open (absolute command, not a delta)
+  Targets are integrated, clamped to a workspace box (WORKSPACE_LO/HI) and leashed to within LEASH = 0.04 m
+  of the measured pinch point. Out-of-range entries are CLIPPED to [-1, 1] (info["action_clipped"]);
+  NaN/inf or a wrong shape raise ValueError with a one-line message.
+  Control rate CONTROL_HZ = 10 Hz; physics dt = 0.002 s, SUBSTEPS = 50 mj_step calls per env step.
+
+Observation, state mode (default): float32 (48,), layout OBS_LAYOUT (the privileged stage is NOT in it):
+    [0:13]  left arm:  pinch pos (3), sin/cos yaw (2), gripper opening in [0,1] (1), joint pos (7)
+    [13:26] right arm: same
+    [26:34] case: pos of the case frame origin (bottom centre) (3), quat wxyz with w >= 0 (4), lid angle rad (1)
+    [34:41] R pod: pos (3), quat (4)          [41:48] L pod: pos (3), quat (4)
+  Pixel mode (obs_mode="pixels"): dict {"state": proprio (26,) float32 = [0:26] above,
+  "front", "wrist_left", "wrist_right": uint8 (S, S, 3)}, rendered offscreen (MUJOCO_GL=egl).
+
+Insertion tolerance
+-------------------
+Pods are boxes with half extents POD_HALF = (5, 11, 20) mm; each slot is a real pocket in the case built
+from box walls, with CLEARANCE = 1.5 mm per side (pocket half extents 6.5 x 12.5 mm, 42 mm deep, no chamfer).
+A pod enters only when its centre is within about +-1.5 mm of the pocket axis and its yaw within about
+7 deg (0.0015 / 0.011 rad, less when also offset); otherwise its bottom face lands on the rim.
+
+Grasping (simplification, stated honestly)
+------------------------------------------
+Arm and finger geoms do not collide with anything (visual + mass only). A grasp is a weld equality
+(hand <-> case/pod) or a connect equality (hand <-> lid tab) that is switched on at the closing edge of the
+gripper command when the pinch point is within GRASP_RADIUS of the object's grasp site and, for the case
+and pods, the finger axis is within GRASP_YAW_TOL of the object's grasp axis and the object is upright.
+It is switched off when the gripper opens. The weld keeps the relative pose at the moment of grasping, so
+grasp errors carry over into the insertion. Objects collide with the table, tray, case pockets and lid.
+
+Randomisation (reset): case origin (0.50, 0.08) +- 0.02 m in x and y, yaw +- 0.25 rad; each pod
++- 0.01 m around its tray spot (tray at (0.50, -0.12), R pod at tray y - 0.03, L pod at y + 0.03), yaw +- 0.25 rad.
+Lid hinge: range [0, 1.92] rad, frictionloss 0.02 N m (about 6x the lid's gravity torque), so it stays put.
+
+Stages (privileged detector `detect_stage`, reads sim state only): info["stage"] in 0..8 is the largest k
+whose condition C_k holds:  C1 case held;  C2 + lid open (> 1.3 rad);  C3 + R pod held;  C4 case held, lid not
+closed, R pod seated;  C5 + L pod held;  C6 + both seated (so closing the lid does not dip the stage);  C7 case held, both seated, lid closed (< 0.05 rad);
+C8 both seated, lid closed, case released on the target pad, upright.  info["stage_flags"] (8,) bool are the
+stages complete now (k < stage); info["stage_reached"] (8,) bool are the stages ever reached this episode.
+Failures do not end the episode; success (stage 8) terminates it; the time limit (max_steps = 600 = 60 s)
+truncates it. reward = stage - previous stage (negative when a stage is undone).
+
+Disturbances (paper Table `tab:q2_disturbance`), AirPodsEnv(disturbance=...), each fires once per episode:
+    "regrasp"     stage 3 reached and R pod lifted 3 cm: the pod is released and put back in the tray.
+    "reopen"      stage 2 reached and lid released: the lid is set closed (open/closed state inverted).
+    "reinsert"    stage 4 reached, R pod released: the pod is pulled out and stood on the table beside the case.
+    "adapt_grasp" stage 2, a free hand within 0.10 m of the R pod: the tray is reshuffled (pods swap spots).
+
+Instability: non-finite state, a MuJoCo BADQACC/BADQPOS/BADQVEL warning, or |qvel| > 100 sets
+info["unstable"] = True and terminated = True; any further step() raises RuntimeError until reset().
+
+Scripted demonstrator (`demo_script`) stands in for teleoperation: waypoints in the action space above,
+closed-loop on privileged poses, with noise (`DemoNoise`: action noise, per-attempt grasp-point error,
+per-attempt slot-position and yaw error) and retries (lift, re-aim, retry; re-grasp a dropped pod).
+
+Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy of the metadata):
+    obs (N, 48) float32, actions (N, 10) float32 in [-1, 1], rewards (N,) float32,
+    stages (N,) int8 stage at obs, next_stages (N,) int8 stage after the action,
+    terminals (N,) bool (success reached), timeouts (N,) bool (last step of an unsuccessful episode),
+    episode_ids (N,) int32, episode_starts (N,) bool,
+    episode_seeds (E,) int64, episode_lengths (E,) int32, episode_success (E,) bool, episode_max_stage (E,) int8,
+    meta_json () str: {"format": "airpods_demos/v1", obs layout, action scaling, noise, ...}.
+  Pixels are not stored: simulation is deterministic, so replaying an episode's actions from its seed
+  (`replay_episode`) reproduces it and can be rendered.
+
+CLI:  python airpods_env.py generate --episodes 80 --out data/airpods_demos.npz
+      python airpods_env.py demo-table --seeds 50
+      python airpods_env.py media --out demo.gif
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+import zipfile
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+# ----------------------------------------------------------------------------------------------------
+# Constants (all SI units: m, rad, s, kg)
+# ----------------------------------------------------------------------------------------------------
+CONTROL_HZ = 10
+PHYSICS_DT = 0.002
+SUBSTEPS = int(round(1.0 / (CONTROL_HZ * PHYSICS_DT)))  # 50
+MAX_STEPS = 600
+DPOS_SCALE = 0.02
+DYAW_SCALE = 0.15
+LEASH = 0.04
+WORKSPACE_LO = np.array([0.20, -0.45, 0.008])
+WORKSPACE_HI = np.array([0.80, 0.45, 0.50])
+YAW_LIMIT = 2.0  # |yaw target| bound, rad (keeps joint 7 off its limits)
+ACTION_DIM = 10
+ARMS = ("left", "right")
+ARM_BASE = {"left": (0.0, 0.25), "right": (0.0, -0.25)}
+
+POD_HALF = (0.005, 0.011, 0.020)
+CLEARANCE = 0.0015  # per side, pocket vs pod
+CASE_X, CASE_Y, CASE_H = 0.065, 0.025, 0.050  # half length, half width, full height
+CASE_FLOOR = 0.008  # pocket floor height in the case frame
+POCKET_HALF = (POD_HALF[0] + CLEARANCE, POD_HALF[1] + CLEARANCE)
+SLOT_X = {"R": 0.035, "L": 0.0}  # pocket centres along the case x axis
+CASE_GRASP_X = -0.045
+LID_T = 0.003  # lid half thickness
+HINGE = (0.0, CASE_Y, CASE_H)  # lid hinge line in the case frame (front edge, away from the right arm)
+TAB = (0.02, -(2 * CASE_Y + 0.006), LID_T)  # tab point in the lid frame; the lid opens about -x
+LID_RANGE = (0.0, 1.92)
+LID_OPEN_GOAL = 1.75
+LID_OPEN_THRESH = 1.3
+LID_CLOSED_THRESH = 0.05
+
+TRAY_POS = (0.50, -0.12)
+TRAY_TOP = 0.008
+POD_TRAY_DY = {"R": -0.03, "L": 0.03}
+CASE_INIT = (0.50, 0.08)
+CASE_RAND_XY, CASE_RAND_YAW = 0.02, 0.25
+POD_RAND_XY, POD_RAND_YAW = 0.01, 0.25
+PLACE_POS = (0.40, 0.22)
+PLACE_TOL = 0.03
+
+OBJECTS = ("case", "pod_R", "pod_L", "lid")
+GRASP_RADIUS = {"case": 0.012, "pod_R": 0.008, "pod_L": 0.008, "lid": 0.010}
+GRASP_YAW_TOL = np.deg2rad(20.0)
+HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2, None: 0.0}
+FINGER_OPEN = 0.04
+UNSTABLE_QVEL = 100.0
+
+PANDA_RANGES = np.array([[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973], [-3.0718, -0.0698],
+                         [-2.8973, 2.8973], [-0.0175, 3.7525], [-2.8973, 2.8973]])
+PANDA_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+HOME_PINCH = {"left": (0.40, 0.22, 0.25), "right": (0.40, -0.22, 0.25)}
+DISTURBANCES = ("regrasp", "reopen", "reinsert", "adapt_grasp")
+STAGE_NAMES = ("grasp_case", "open_case", "grasp_R_pod", "insert_R_pod",
+               "grasp_L_pod", "insert_L_pod", "close_case", "place_case")
+
+OBS_LAYOUT = {
+    "left_pinch_pos": (0, 3), "left_yaw_sincos": (3, 5), "left_gripper": (5, 6), "left_qpos": (6, 13),
+    "right_pinch_pos": (13, 16), "right_yaw_sincos": (16, 18), "right_gripper": (18, 19), "right_qpos": (19, 26),
+    "case_pos": (26, 29), "case_quat": (29, 33), "lid_angle": (33, 34),
+    "pod_R_pos": (34, 37), "pod_R_quat": (37, 41), "pod_L_pos": (41, 44), "pod_L_quat": (44, 48),
+}
+OBS_DIM = 48
+PROPRIO_DIM = 26
+
+
+# ----------------------------------------------------------------------------------------------------
+# Small helpers
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class Box:
+    """Gymnasium-like Box space without gymnasium: shape, low, high, dtype, sample(), contains()."""
+    low: np.ndarray
+    high: np.ndarray
+    dtype: type = np.float32
+
+    @property
+    def shape(self):
+        return self.low.shape
+
+    def sample(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        rng = rng or np.random.default_rng()
+        if np.issubdtype(self.dtype, np.integer):
+            return rng.integers(self.low, self.high, endpoint=True).astype(self.dtype)
+        lo, hi = np.maximum(self.low, -1e3), np.minimum(self.high, 1e3)
+        return rng.uniform(lo, hi).astype(self.dtype)
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x)
+        return x.shape == self.shape and bool(np.all(x >= self.low) and np.all(x <= self.high))
+
+
+def wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def rotz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def mat_yaw(R: np.ndarray) -> float:
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def nearest_mod_pi(target: float, ref: float) -> float:
+    """The angle congruent to `target` modulo pi that is closest to `ref` (grippers/pods are pi-symmetric)."""
+    return ref + float(wrap(2 * (target - ref)) / 2)
+
+
+def _f(*v) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Scene
+# ----------------------------------------------------------------------------------------------------
+def _arm_xml(p: str, base, rgba: str) -> str:
+    """Franka Panda kinematic chain (public joint layout of the Panda; link offsets 0.333/0.316/0.0825/0.384/
+    0.088/0.107 m), primitive geoms, gravity compensated, non-colliding."""
+    bx, by = base
+    seg = lambda a, b, r=0.045: f'<geom type="capsule" fromto="{_f(*a, *b)}" size="{r}"/>'
+    j = lambda i: f'<joint name="{p}j{i}" range="{_f(*PANDA_RANGES[i - 1])}"/>'
+    return f"""
+  <body name="{p}link0" pos="{_f(bx, by, 0)}" childclass="arm">
+    <geom type="cylinder" size="0.07 0.06" pos="0 0 0.06" rgba="{rgba}"/>
+    <body name="{p}link1" pos="0 0 0.333" gravcomp="1">
+      {j(1)}<inertial pos="0 0 -0.07" mass="4.97" diaginertia="0.70 0.70 0.01"/>
+      {seg((0, 0, -0.21), (0, 0, 0), 0.06)}
+      <body name="{p}link2" quat="1 -1 0 0" gravcomp="1">
+        {j(2)}<inertial pos="0 -0.07 0" mass="0.65" diaginertia="0.008 0.03 0.028"/>
+        {seg((0, 0, 0), (0, -0.316, 0), 0.055)}
+        <body name="{p}link3" pos="0 -0.316 0" quat="1 1 0 0" gravcomp="1">
+          {j(3)}<inertial pos="0.04 0.03 -0.07" mass="3.23" diaginertia="0.04 0.036 0.01"/>
+          {seg((0, 0, 0), (0.0825, 0, 0), 0.05)}
+          <body name="{p}link4" pos="0.0825 0 0" quat="1 1 0 0" gravcomp="1">
+            {j(4)}<inertial pos="-0.05 0.1 0" mass="3.59" diaginertia="0.03 0.025 0.015"/>
+            {seg((0, 0, 0), (-0.0825, 0.384, 0), 0.05)}
+            <body name="{p}link5" pos="-0.0825 0.384 0" quat="1 -1 0 0" gravcomp="1">
+              {j(5)}<inertial pos="0 0.04 -0.1" mass="1.23" diaginertia="0.035 0.03 0.008"/>
+              <geom type="sphere" size="0.05"/>
+              <body name="{p}link6" quat="1 1 0 0" gravcomp="1">
+                {j(6)}<inertial pos="0.06 -0.01 0" mass="1.67" diaginertia="0.002 0.004 0.005"/>
+                {seg((0, 0, 0), (0.088, 0, 0), 0.045)}
+                <body name="{p}link7" pos="0.088 0 0" quat="1 1 0 0" gravcomp="1">
+                  {j(7)}<inertial pos="0 0 0.08" mass="0.74" diaginertia="0.01 0.01 0.01"/>
+                  <geom type="cylinder" size="0.04 0.03" pos="0 0 0.06" rgba="{rgba}"/>
+                  <body name="{p}hand" pos="0 0 0.107" quat="0.9238795 0 0 -0.3826834" gravcomp="1">
+                    <inertial pos="0 0 0.03" mass="0.73" diaginertia="0.001 0.0025 0.0017"/>
+                    <geom type="box" size="0.02 0.09 0.025" pos="0 0 0.03"/>
+                    <site name="{p}pinch" pos="0 0 0.1034" size="0.004" rgba="1 0 0 1" group="2"/>
+                    <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24" fovy="75"/>
+                    <body name="{p}finger_a" pos="0 0 0.0584" gravcomp="1">
+                      <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2" armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" mass="0.02" rgba="0.2 0.2 0.2 1"/>
+                    </body>
+                    <body name="{p}finger_b" pos="0 0 0.0584" gravcomp="1">
+                      <joint name="{p}fb" type="slide" axis="0 -1 0" range="0 0.04" damping="2" armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" quat="0 0 0 1" mass="0.02"
+                            rgba="0.2 0.2 0.2 1"/>
+                    </body>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </body>"""
+
+
+def _case_xml() -> str:
+    X, Y, H, F = CASE_X, CASE_Y, CASE_H, CASE_FLOOR
+    px, py = POCKET_HALF
+    wz, wh = (H + F) / 2, (H - F) / 2
+    g = 'rgba="0.93 0.93 0.95 1" mass="0.008" class="obj"'
+    walls = [f'<geom type="box" size="{_f(X, Y, F / 2)}" pos="{_f(0, 0, F / 2)}" {g}/>',
+             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" pos="{_f(0, (Y + py) / 2, wz)}" {g}/>',
+             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" pos="{_f(0, -(Y + py) / 2, wz)}" {g}/>']
+    xs = sorted(SLOT_X.values())
+    edges = [-X] + [e for s in xs for e in (s - px, s + px)] + [X]
+    for x0, x1 in zip(edges[0::2], edges[1::2]):
+        walls.append(f'<geom type="box" size="{_f((x1 - x0) / 2, py, wh)}" pos="{_f((x0 + x1) / 2, 0, wz)}" {g}/>')
+    sx, sy = CASE_INIT
+    return f"""
+  <body name="case" pos="{_f(sx, sy, 0)}">
+    <freejoint name="case_free"/>
+    {''.join(walls)}
+    <site name="case_grasp" pos="{_f(CASE_GRASP_X, 0, H / 2)}" size="0.003" group="2"/>
+    <site name="slot_R" pos="{_f(SLOT_X['R'], 0, F)}" size="0.003" group="2"/>
+    <site name="slot_L" pos="{_f(SLOT_X['L'], 0, F)}" size="0.003" group="2"/>
+    <body name="lid" pos="{_f(*HINGE)}">
+      <joint name="lid_hinge" type="hinge" axis="-1 0 0" range="{_f(*LID_RANGE)}" limited="true"
+             frictionloss="0.02" damping="0.002" armature="0.0002"/>
+      <geom type="box" size="{_f(X, Y, LID_T)}" pos="{_f(0, -Y, LID_T)}" mass="0.012" rgba="0.85 0.85 0.9 1"
+            class="obj"/>
+      <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001" rgba="0.3 0.5 0.9 1"
+            class="obj"/>
+      <site name="lid_tab" pos="{_f(*TAB)}" size="0.003" group="2"/>
+    </body>
+  </body>"""
+
+
+def _pod_xml(side: str) -> str:
+    x, y = TRAY_POS[0], TRAY_POS[1] + POD_TRAY_DY[side]
+    rgba = "0.98 0.98 0.98 1" if side == "R" else "0.98 0.92 0.80 1"
+    return f"""
+  <body name="pod_{side}" pos="{_f(x, y, TRAY_TOP + POD_HALF[2])}">
+    <freejoint name="pod_{side}_free"/>
+    <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}" class="obj"/>
+    <site name="pod_{side}_grasp" pos="0 0 0.01" size="0.003" group="2"/>
+  </body>"""
+
+
+def _look_at(pos, target):
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return _f(*x, *y)
+
+
+def build_mjcf() -> str:
+    """The whole scene as an MJCF string (table, tray, target pad, case with pockets and lid, pods, two arms,
+    grasp equalities, cameras)."""
+    eqs = []
+    for arm in ARMS:
+        for obj in ("case", "pod_R", "pod_L"):
+            eqs.append(f'<weld name="{arm}_{obj}" body1="{arm}_hand" body2="{obj}" active="false" '
+                       f'relpose="0 0 0 1 0 0 0" solref="0.01 1"/>')
+        eqs.append(f'<connect name="{arm}_lid" body1="{arm}_hand" body2="lid" anchor="0 0 0" active="false" '
+                   f'solref="0.02 1"/>')
+    acts = []
+    for arm in ARMS:
+        for i in range(1, 8):
+            kp = 1500 if i <= 4 else 600
+            acts.append(f'<position name="{arm}_a{i}" joint="{arm}_j{i}" kp="{kp}" dampratio="1" '
+                        f'ctrlrange="{_f(*PANDA_RANGES[i - 1])}"/>')
+        for fj in ("fa", "fb"):
+            acts.append(f'<position name="{arm}_{fj}" joint="{arm}_{fj}" kp="300" dampratio="1" ctrlrange="0 0.04"/>')
+    tx, ty = TRAY_POS
+    return f"""<mujoco model="airpods_dual_arm">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="pyramidal"/>
+  <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
+  <default>
+    <default class="arm"><geom contype="0" conaffinity="0" group="1" rgba="0.92 0.92 0.94 1" density="0"/>
+      <joint damping="5" armature="0.1"/></default>
+    <default class="obj"><geom friction="0.4 0.005 0.0001" solref="0.004 1" condim="3"/></default>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" width="256" height="256"/>
+    <material name="wood" texture="grid" texrepeat="6 6"/>
+  </asset>
+  <worldbody>
+    <light pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
+    <camera name="front" pos="1.15 0 0.55" xyaxes="{_look_at((1.15, 0, 0.55), (0.45, 0, 0.0))}" fovy="45"/>
+    <camera name="top" pos="0.5 0 1.1" xyaxes="0 1 0 -1 0 0" fovy="45"/>
+    <geom name="table" type="box" size="0.6 0.7 0.02" pos="0.45 0 -0.02" material="wood"/>
+    <geom name="tray" type="box" size="0.045 0.065 {TRAY_TOP / 2}" pos="{_f(tx, ty, TRAY_TOP / 2)}"
+          rgba="0.2 0.3 0.35 1" class="obj"/>
+    <geom name="place_pad" type="box" size="0.06 0.035 0.0005" pos="{_f(*PLACE_POS, 0.0005)}" rgba="0.2 0.8 0.3 0.6"
+          contype="0" conaffinity="0"/>
+    {_arm_xml('left_', ARM_BASE['left'], '0.35 0.35 0.4 1')}
+    {_arm_xml('right_', ARM_BASE['right'], '0.35 0.35 0.4 1')}
+    {_case_xml()}
+    {_pod_xml('R')}
+    {_pod_xml('L')}
+  </worldbody>
+  <equality>{''.join(eqs)}</equality>
+  <actuator>{''.join(acts)}</actuator>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------------
+# Privileged stage detector
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class StageInfo:
+    stage: int  # number of completed stages, 0..8
+    flags: np.ndarray  # (8,) bool, stages complete in this state
+    predicates: dict
+
+
+class _Ids:
+    """Integer ids of everything the env and the detector read."""
+
+    def __init__(self, m: mujoco.MjModel):
+        n = lambda t, s: mujoco.mj_name2id(m, t, s)
+        B, J, S, E, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE,
+                         mujoco.mjtObj.mjOBJ_EQUALITY, mujoco.mjtObj.mjOBJ_ACTUATOR)
+        self.body = {k: n(B, k) for k in ("case", "pod_R", "pod_L", "lid", "left_hand", "right_hand")}
+        self.site = {k: n(S, k) for k in ("case_grasp", "pod_R_grasp", "pod_L_grasp", "lid_tab", "left_pinch",
+                                          "right_pinch", "slot_R", "slot_L")}
+        self.eq = {(a, o): n(E, f"{a}_{o}") for a in ARMS for o in OBJECTS}
+        self.arm_jnt = np.array([[n(J, f"{a}_j{i}") for i in range(1, 8)] for a in ARMS])
+        self.arm_qadr = m.jnt_qposadr[self.arm_jnt]
+        self.arm_dadr = m.jnt_dofadr[self.arm_jnt]
+        self.finger_qadr = np.array([[m.jnt_qposadr[n(J, f"{a}_{f}")] for f in ("fa", "fb")] for a in ARMS])
+        self.arm_act = np.array([[n(A, f"{a}_a{i}") for i in range(1, 8)] for a in ARMS])
+        self.finger_act = np.array([[n(A, f"{a}_{f}") for f in ("fa", "fb")] for a in ARMS])
+        self.lid_qadr = m.jnt_qposadr[n(J, "lid_hinge")]
+        self.free_qadr = {k: m.jnt_qposadr[n(J, f"{k}_free")] for k in ("case", "pod_R", "pod_L")}
+        self.free_dadr = {k: m.jnt_dofadr[n(J, f"{k}_free")] for k in ("case", "pod_R", "pod_L")}
+        self.cams = {k: n(mujoco.mjtObj.mjOBJ_CAMERA, k) for k in ("front", "left_wrist", "right_wrist", "top")}
+
+
+def held_by(d: mujoco.MjData, ids: _Ids, obj: str) -> str | None:
+    for a in ARMS:
+        if d.eq_active[ids.eq[(a, obj)]]:
+            return a
+    return None
+
+
+def pod_in_case(d: mujoco.MjData, ids: _Ids, side: str) -> np.ndarray:
+    """R pod / L pod centre in the case frame minus its seated position (pocket centre, pod on the floor)."""
+    Rc = d.xmat[ids.body["case"]].reshape(3, 3)
+    rel = Rc.T @ (d.xpos[ids.body[f"pod_{side}"]] - d.xpos[ids.body["case"]])
+    return rel - np.array([SLOT_X[side], 0.0, CASE_FLOOR + POD_HALF[2]])
+
+
+def pod_seated(d: mujoco.MjData, ids: _Ids, side: str) -> bool:
+    """Pod inside its pocket: laterally within the clearance (+1 mm), bottom within 6 mm of the pocket floor,
+    and parallel to the case (< 10 deg)."""
+    e = pod_in_case(d, ids, side)
+    zc = d.xmat[ids.body["case"]].reshape(3, 3)[:, 2]
+    zp = d.xmat[ids.body[f"pod_{side}"]].reshape(3, 3)[:, 2]
+    return bool(abs(e[0]) < CLEARANCE + 0.001 and abs(e[1]) < CLEARANCE + 0.001 and -0.002 < e[2] < 0.006
+                and float(zc @ zp) > np.cos(np.deg2rad(10)))
+
+
+def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids) -> StageInfo:
+    """Privileged stage detector: reads only sim state (poses, lid angle, active grasp equalities).
+    Call after mj_forward / mj_step (uses d.xpos, d.xmat)."""
+    lid = float(d.qpos[ids.lid_qadr])
+    cb = ids.body["case"]
+    case_held = held_by(d, ids, "case") is not None
+    lid_open, lid_closed = lid > LID_OPEN_THRESH, lid < LID_CLOSED_THRESH
+    r_held, l_held = held_by(d, ids, "pod_R") is not None, held_by(d, ids, "pod_L") is not None
+    r_in, l_in = pod_seated(d, ids, "R"), pod_seated(d, ids, "L")
+    upright = float(d.xmat[cb].reshape(3, 3)[2, 2]) > np.cos(np.deg2rad(10))
+    placed = (not case_held and upright and float(d.xpos[cb][2]) < 0.004
+              and float(np.hypot(*(d.xpos[cb][:2] - np.array(PLACE_POS)))) < PLACE_TOL)
+    C = [True,
+         case_held,
+         case_held and lid_open,
+         case_held and lid_open and r_held and not r_in,
+         case_held and not lid_closed and r_in,
+         case_held and not lid_closed and r_in and l_held and not l_in,
+         case_held and not lid_closed and r_in and l_in,
+         case_held and lid_closed and r_in and l_in,
+         lid_closed and r_in and l_in and placed]
+    stage = max(k for k, c in enumerate(C) if c)
+    flags = np.arange(8) < stage
+    pred = dict(case_held=case_held, lid_angle=lid, lid_open=lid_open, lid_closed=lid_closed, r_held=r_held,
+                l_held=l_held, r_seated=r_in, l_seated=l_in, case_placed=placed)
+    return StageInfo(stage, flags, pred)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Environment
+# ----------------------------------------------------------------------------------------------------
+class AirPodsEnv:
+    """Gymnasium-style env: reset(seed=) -> (obs, info); step(a) -> (obs, reward, terminated, truncated, info)."""
+
+    metadata = {"render_fps": CONTROL_HZ}
+
+    def __init__(self, obs_mode: str = "state", image_size: int = 96, max_steps: int = MAX_STEPS,
+                 disturbance: str | None = None, render_size: tuple[int, int] = (480, 640)):
+        if obs_mode not in ("state", "pixels"):
+            raise ValueError(f"obs_mode must be 'state' or 'pixels', got {obs_mode!r}")
+        if disturbance is not None and disturbance not in DISTURBANCES:
+            raise ValueError(f"disturbance must be one of {DISTURBANCES} or None, got {disturbance!r}")
+        if int(max_steps) <= 0:
+            raise ValueError(f"max_steps must be positive, got {max_steps}")
+        self.obs_mode, self.image_size, self.max_steps = obs_mode, int(image_size), int(max_steps)
+        self.disturbance, self.render_size = disturbance, tuple(render_size)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf())
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        self.ids = _Ids(self.model)
+        self._renderers: dict = {}
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
+        self._q_lo = PANDA_RANGES[:, 0] + 0.01
+        self._q_hi = PANDA_RANGES[:, 1] - 0.01
+        self.action_space = Box(-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
+        if obs_mode == "state":
+            self.observation_space = Box(np.full(OBS_DIM, -np.inf, np.float32), np.full(OBS_DIM, np.inf, np.float32))
+        else:
+            S = self.image_size
+            img = Box(np.zeros((S, S, 3), np.uint8), np.full((S, S, 3), 255, np.uint8), np.uint8)
+            self.observation_space = {"state": Box(np.full(PROPRIO_DIM, -np.inf, np.float32),
+                                                   np.full(PROPRIO_DIM, np.inf, np.float32)),
+                                      "front": img, "wrist_left": img, "wrist_right": img}
+        self._home = self._solve_home()
+        self._np_random = np.random.default_rng()
+        self._needs_reset = True
+        self.physics_time = 0.0  # seconds spent inside mj_step (for bench_airpods_env.py)
+
+    # ---------------- kinematics / IK ----------------
+    def _target_rot(self, yaw: float) -> np.ndarray:
+        return rotz(yaw) @ np.diag([1.0, -1.0, -1.0])  # gripper z down, finger axis = -y rotated by yaw
+
+    def _ik_iterate(self, q: np.ndarray, p_t: np.ndarray, yaw_t: np.ndarray, iters: int,
+                    null_gain: float = 0.05) -> np.ndarray:
+        """DLS IK on the scratch MjData for both arms at once. q (2,7) warm start -> (2,7) joint targets."""
+        m, sd, ids = self.model, self._scratch, self.ids
+        q = q.copy()
+        lam2 = 0.03 ** 2
+        for _ in range(iters):
+            sd.qpos[ids.arm_qadr.ravel()] = q.ravel()
+            mujoco.mj_kinematics(m, sd)
+            mujoco.mj_comPos(m, sd)
+            for i, arm in enumerate(ARMS):
+                sid = ids.site[f"{arm}_pinch"]
+                R = sd.site_xmat[sid].reshape(3, 3)
+                Rt = self._target_rot(yaw_t[i])
+                e = np.empty(6)
+                e[:3] = p_t[i] - sd.site_xpos[sid]
+                e[3:] = 0.5 * (np.cross(R[:, 0], Rt[:, 0]) + np.cross(R[:, 1], Rt[:, 1]) + np.cross(R[:, 2], Rt[:, 2]))
+                mujoco.mj_jacSite(m, sd, self._jacp, self._jacr, sid)
+                dadr = ids.arm_dadr[i]
+                J = np.vstack([self._jacp[:, dadr], self._jacr[:, dadr]])
+                A = np.linalg.solve(J @ J.T + lam2 * np.eye(6), np.column_stack([e, J]))
+                dq = J.T @ A[:, 0]
+                if null_gain:
+                    n = null_gain * (self._home[i] - q[i]) if hasattr(self, "_home") else 0.0
+                    dq += n - J.T @ (A[:, 1:] @ n)
+                q[i] = np.clip(q[i] + dq, self._q_lo, self._q_hi)
+        return q
+
+    def _solve_home(self) -> np.ndarray:
+        q = np.stack([PANDA_HOME, PANDA_HOME])
+        p = np.array([HOME_PINCH[a] for a in ARMS])
+        q = self._ik_iterate(q, p, np.zeros(2), iters=200, null_gain=0.0)
+        sd = self._scratch
+        sd.qpos[self.ids.arm_qadr.ravel()] = q.ravel()
+        mujoco.mj_kinematics(self.model, sd)
+        for i, a in enumerate(ARMS):
+            err = np.linalg.norm(sd.site_xpos[self.ids.site[f"{a}_pinch"]] - p[i])
+            if err > 1e-3:
+                raise RuntimeError(f"home IK failed for {a} arm (error {err:.4f} m)")
+        return q
+
+    # ---------------- state access (privileged; used by detector, demonstrator, tests) ----------------
+    def pinch_pose(self, i: int) -> tuple[np.ndarray, float]:
+        sid = self.ids.site[f"{ARMS[i]}_pinch"]
+        return self.data.site_xpos[sid].copy(), mat_yaw(self.data.site_xmat[sid].reshape(3, 3))
+
+    def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        b = self.ids.body[name]
+        return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
+
+    def site_pos(self, name: str) -> np.ndarray:
+        return self.data.site_xpos[self.ids.site[name]].copy()
+
+    def lid_angle(self) -> float:
+        return float(self.data.qpos[self.ids.lid_qadr])
+
+    def held(self, i: int) -> str | None:
+        for o in OBJECTS:
+            if self.data.eq_active[self.ids.eq[(ARMS[i], o)]]:
+                return o
+        return None
+
+    def lid_tab_world(self, theta: float) -> np.ndarray:
+        cp, Rc = self.body_pose("case")
+        return cp + Rc @ (np.array(HINGE) + rotx(-theta) @ np.array(TAB))
+
+    def slot_world(self, side: str) -> tuple[np.ndarray, float]:
+        """Seated pod-centre position of a slot in the world, and the case yaw."""
+        cp, Rc = self.body_pose("case")
+        return cp + Rc @ np.array([SLOT_X[side], 0.0, CASE_FLOOR + POD_HALF[2]]), mat_yaw(Rc)
+
+    def stage_info(self) -> StageInfo:
+        return detect_stage(self.model, self.data, self.ids)
+
+    # ---------------- scene editing (reset, disturbances, tests) ----------------
+    def set_object_pose(self, name: str, pos, quat=None, yaw: float | None = None):
+        """Teleport a free object (case, pod_R, pod_L); zero its velocity. Call forward() afterwards."""
+        qa, da = self.ids.free_qadr[name], self.ids.free_dadr[name]
+        if quat is None:
+            quat = yaw_quat(0.0 if yaw is None else yaw)
+        self.data.qpos[qa:qa + 3] = pos
+        self.data.qpos[qa + 3:qa + 7] = np.asarray(quat) / np.linalg.norm(quat)
+        self.data.qvel[da:da + 6] = 0.0
+
+    def set_lid(self, angle: float):
+        self.data.qpos[self.ids.lid_qadr] = angle
+        self.data.qvel[self.model.jnt_dofadr[self.model.body_jntadr[self.ids.body["lid"]]]] = 0.0
+
+    def forward(self):
+        mujoco.mj_forward(self.model, self.data)
+
+    def attach(self, i: int, obj: str):
+        """Activate the grasp equality arm i <-> obj, keeping the current relative pose."""
+        m, d, ids = self.model, self.data, self.ids
+        eq = ids.eq[(ARMS[i], obj)]
+        b1, b2 = ids.body[f"{ARMS[i]}_hand"], ids.body[obj]
+        p1, R1 = d.xpos[b1], d.xmat[b1].reshape(3, 3)
+        if obj == "lid":
+            w = d.site_xpos[ids.site["lid_tab"]]
+            R2 = d.xmat[b2].reshape(3, 3)
+            m.eq_data[eq, 0:3] = R1.T @ (w - p1)
+            m.eq_data[eq, 3:6] = R2.T @ (w - d.xpos[b2])
+        else:
+            q1inv = np.empty(4)
+            mujoco.mju_negQuat(q1inv, d.xquat[b1])
+            qrel = np.empty(4)
+            mujoco.mju_mulQuat(qrel, q1inv, d.xquat[b2])
+            m.eq_data[eq, 0:3] = 0.0
+            m.eq_data[eq, 3:6] = R1.T @ (d.xpos[b2] - p1)
+            m.eq_data[eq, 6:10] = qrel
+            m.eq_data[eq, 10] = 1.0
+            m.eq_data[eq, 11] = 0.0
+        d.eq_active[eq] = 1
+        self._grip_closed[i] = True
+
+    def detach(self, i: int):
+        for o in OBJECTS:
+            self.data.eq_active[self.ids.eq[(ARMS[i], o)]] = 0
+
+    def _graspable(self, i: int) -> str | None:
+        d, ids = self.data, self.ids
+        pinch = d.site_xpos[ids.site[f"{ARMS[i]}_pinch"]]
+        Rh = d.site_xmat[ids.site[f"{ARMS[i]}_pinch"]].reshape(3, 3)
+        for obj, site in (("pod_R", "pod_R_grasp"), ("pod_L", "pod_L_grasp"), ("case", "case_grasp"),
+                          ("lid", "lid_tab")):
+            if held_by(d, ids, obj) is not None:
+                continue
+            if np.linalg.norm(d.site_xpos[ids.site[site]] - pinch) > GRASP_RADIUS[obj]:
+                continue
+            if obj != "lid":
+                Ro = d.xmat[ids.body[obj]].reshape(3, 3)
+                if Ro[2, 2] < np.cos(np.deg2rad(30)):
+                    continue  # not upright: no top-down grasp
+                if abs(float(Rh[:, 1] @ Ro[:, 0])) > np.sin(GRASP_YAW_TOL):
+                    continue  # finger axis not along the object's y (grasp) axis
+            return obj
+        return None
+
+    # ---------------- gym API ----------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+        rng = self._np_random
+        m, d, ids = self.model, self.data, self.ids
+        mujoco.mj_resetData(m, d)
+        for i in range(2):
+            d.qpos[ids.arm_qadr[i]] = self._home[i]
+            d.ctrl[ids.arm_act[i]] = self._home[i]
+            d.qpos[ids.finger_qadr[i]] = FINGER_OPEN
+            d.ctrl[ids.finger_act[i]] = FINGER_OPEN
+        d.eq_active[:] = 0
+        cx, cy = np.array(CASE_INIT) + rng.uniform(-CASE_RAND_XY, CASE_RAND_XY, 2)
+        self.set_object_pose("case", (cx, cy, 0.0), yaw=rng.uniform(-CASE_RAND_YAW, CASE_RAND_YAW))
+        self.set_lid(0.0)
+        for side in ("R", "L"):
+            self._place_pod_in_tray(side, side, rng)
+        mujoco.mj_forward(m, d)
+        self._grip_closed = np.zeros(2, bool)
+        self._q_cmd = self._home.copy()
+        mujoco.mj_step(m, d, nstep=25)  # settle contacts
+        self._p_cmd = np.stack([self.pinch_pose(i)[0] for i in range(2)])
+        self._yaw_cmd = np.array([self.pinch_pose(i)[1] for i in range(2)])
+        self._warn0 = self._warn_count()
+        self._t = 0
+        self._unstable = False
+        self._needs_reset = False
+        self._disturbed = False
+        self._disturb_step = -1
+        si = self.stage_info()
+        self._stage = si.stage
+        self._reached = si.flags.copy()
+        self._max_stage = si.stage
+        return self._obs(), self._info(si, False)
+
+    def _place_pod_in_tray(self, side: str, spot: str, rng: np.random.Generator):
+        x = TRAY_POS[0] + rng.uniform(-POD_RAND_XY, POD_RAND_XY)
+        y = TRAY_POS[1] + POD_TRAY_DY[spot] + rng.uniform(-POD_RAND_XY, POD_RAND_XY)
+        self.set_object_pose(f"pod_{side}", (x, y, TRAY_TOP + POD_HALF[2] + 0.0005),
+                             yaw=rng.uniform(-POD_RAND_YAW, POD_RAND_YAW))
+
+    def check_action(self, action) -> tuple[np.ndarray, bool]:
+        """Validate an action: ValueError on wrong shape / non-finite; clip to [-1, 1] (returns clipped flag)."""
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): {e}") from None
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf at indices {np.flatnonzero(~np.isfinite(a)).tolist()}")
+        c = np.clip(a, -1.0, 1.0)
+        return c, bool(np.any(c != a))
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()" if not self._unstable else
+                               "simulation went unstable; call reset() before step()")
+        a, clipped = self.check_action(action)
+        m, d, ids = self.model, self.data, self.ids
+        # 1) integrate Cartesian targets, clamp to workspace, leash to the measured pinch point
+        for i in range(2):
+            u = a[5 * i:5 * i + 5]
+            p_meas, _ = self.pinch_pose(i)
+            p = np.clip(self._p_cmd[i] + u[:3] * DPOS_SCALE, WORKSPACE_LO, WORKSPACE_HI)
+            off = p - p_meas
+            n = np.linalg.norm(off)
+            self._p_cmd[i] = p if n <= LEASH else p_meas + off * (LEASH / n)
+            self._yaw_cmd[i] = np.clip(self._yaw_cmd[i] + u[3] * DYAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
+            # 2) gripper / grasp equalities
+            close = u[4] > 0.0
+            if close and not self._grip_closed[i]:
+                obj = self._graspable(i)
+                if obj is not None:
+                    self.attach(i, obj)
+            elif not close and self._grip_closed[i]:
+                self.detach(i)
+            self._grip_closed[i] = close
+            width = FINGER_OPEN if not close else HELD_HALF_WIDTH[self.held(i)]
+            d.ctrl[ids.finger_act[i]] = width
+        # 3) IK -> joint position targets
+        self._q_cmd = self._ik_iterate(self._q_cmd, self._p_cmd, self._yaw_cmd, iters=2)
+        d.ctrl[ids.arm_act.ravel()] = self._q_cmd.ravel()
+        # 4) physics
+        t0 = time.perf_counter()
+        mujoco.mj_step(m, d, nstep=SUBSTEPS)
+        self.physics_time += time.perf_counter() - t0
+        self._t += 1
+        unstable = self._check_unstable()
+        if not unstable:
+            self._maybe_disturb()
+        si = self.stage_info()
+        reward = float(si.stage - self._stage) if not unstable else 0.0
+        self._stage = si.stage
+        self._reached |= si.flags
+        self._max_stage = max(self._max_stage, si.stage)
+        success = si.stage == 8 and not unstable
+        terminated = bool(success or unstable)
+        truncated = bool(self._t >= self.max_steps and not terminated)
+        if unstable:
+            self._unstable = True
+            self._needs_reset = True
+        info = self._info(si, clipped)
+        return self._obs(), reward, terminated, truncated, info
+
+    def _warn_count(self) -> int:
+        W = mujoco.mjtWarning
+        return sum(int(self.data.warning[w].number) for w in (W.mjWARN_BADQACC, W.mjWARN_BADQPOS, W.mjWARN_BADQVEL))
+
+    def _check_unstable(self) -> bool:
+        d = self.data
+        bad = (not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel))
+               or self._warn_count() > self._warn0 or float(np.max(np.abs(d.qvel))) > UNSTABLE_QVEL)
+        return bool(bad)
+
+    def _info(self, si: StageInfo, clipped: bool) -> dict:
+        return {"stage": si.stage, "stage_flags": si.flags.copy(), "stage_reached": self._reached.copy(),
+                "max_stage": self._max_stage,
+                "success": bool(si.stage == 8 and not self._unstable), "unstable": bool(self._unstable),
+                "action_clipped": clipped, "held": (self.held(0), self.held(1)), "lid_angle": si.predicates["lid_angle"],
+                "disturbance": self.disturbance, "disturbance_fired": self._disturbed,
+                "disturbance_step": self._disturb_step, "t": self._t}
+
+    # ---------------- disturbances ----------------
+    def _maybe_disturb(self):
+        if self.disturbance is None or self._disturbed:
+            return
+        d, ids, rng = self.data, self.ids, self._np_random
+        st = self.stage_info()
+        fire = False
+        if self.disturbance == "regrasp":
+            arm = held_by(d, ids, "pod_R")
+            if st.stage >= 3 and arm is not None and self.body_pose("pod_R")[0][2] > TRAY_TOP + POD_HALF[2] + 0.03:
+                self.detach(ARMS.index(arm))
+                self._place_pod_in_tray("R", "R", rng)
+                fire = True
+        elif self.disturbance == "reopen":
+            if st.stage >= 2 and held_by(d, ids, "lid") is None and st.predicates["lid_open"]:
+                self.set_lid(0.0)
+                fire = True
+        elif self.disturbance == "reinsert":
+            if st.stage >= 4 and held_by(d, ids, "pod_R") is None and st.predicates["r_seated"]:
+                cp, Rc = self.body_pose("case")
+                p = cp + Rc @ np.array([SLOT_X["R"], -0.07, 0.0])
+                self.set_object_pose("pod_R", (p[0], p[1], POD_HALF[2] + 0.0005), yaw=mat_yaw(Rc))
+                fire = True
+        elif self.disturbance == "adapt_grasp":
+            if st.stage == 2:
+                pod = self.body_pose("pod_R")[0]
+                for i in range(2):
+                    if self.held(i) is None and np.linalg.norm(self.pinch_pose(i)[0][:2] - pod[:2]) < 0.10:
+                        self._place_pod_in_tray("R", "L", rng)
+                        self._place_pod_in_tray("L", "R", rng)
+                        fire = True
+                        break
+        if fire:
+            self._disturbed, self._disturb_step = True, self._t
+            mujoco.mj_forward(self.model, self.data)
+
+    # ---------------- observations / rendering ----------------
+    def _state_vector(self) -> np.ndarray:
+        d, ids = self.data, self.ids
+        out = np.empty(OBS_DIM, np.float64)
+        for i in range(2):
+            p, yaw = self.pinch_pose(i)
+            o = 13 * i
+            out[o:o + 3] = p
+            out[o + 3:o + 5] = (np.sin(yaw), np.cos(yaw))
+            out[o + 5] = d.qpos[ids.finger_qadr[i]].sum() / (2 * FINGER_OPEN)
+            out[o + 6:o + 13] = d.qpos[ids.arm_qadr[i]]
+        for name, o in (("case", 26), ("pod_R", 34), ("pod_L", 41)):
+            b = ids.body[name]
+            q = d.xquat[b]
+            out[o:o + 3] = d.xpos[b]
+            out[o + 3:o + 7] = q if q[0] >= 0 else -q
+        out[33] = d.qpos[ids.lid_qadr]
+        return out.astype(np.float32)
+
+    def _obs(self):
+        s = self._state_vector()
+        if self.obs_mode == "state":
+            return s
+        S = self.image_size
+        return {"state": s[:PROPRIO_DIM], "front": self.render_camera("front", S, S),
+                "wrist_left": self.render_camera("left_wrist", S, S),
+                "wrist_right": self.render_camera("right_wrist", S, S)}
+
+    def render_camera(self, camera: str, height: int, width: int) -> np.ndarray:
+        key = (height, width)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, height, width)
+        r = self._renderers[key]
+        r.update_scene(self.data, camera=camera)
+        return r.render().copy()
+
+    def render(self, camera: str = "front") -> np.ndarray:
+        """RGB uint8 (H, W, 3) frame of `camera` at render_size, for videos."""
+        return self.render_camera(camera, *self.render_size)
+
+    def close(self):
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Scripted demonstrator (stands in for GELLO teleoperation)
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class DemoNoise:
+    """Imperfection of the scripted demonstrator. Defaults make the insertions the hard part."""
+    action_std: float = 0.03
+    """additive N(0, std) on the moving arm's normalised motion dims (x, y, z, yaw), every step"""
+    grasp_xy_std: float = 0.002
+    """m, per-attempt error of the perceived grasp point (grasp radius is 8-12 mm)"""
+    insert_xy_std: float = 0.0012
+    """m, per-attempt error of the perceived slot position (clearance is 1.5 mm per side)"""
+    insert_yaw_std: float = 0.04
+    """rad, per-attempt error of the perceived slot yaw (tolerance about 0.13 rad)"""
+    max_retries: int = 3
+    """retries per sub-task (grasp, insertion attempt, lid) before the demonstrator gives up"""
+
+    @classmethod
+    def off(cls) -> "DemoNoise":
+        return cls(action_std=0.0, grasp_xy_std=0.0, insert_xy_std=0.0, insert_yaw_std=0.0)
+
+
+def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator):
+    """Generator of actions (10,) for one episode: left arm holds/places the case, right arm does the rest.
+    Closed loop on privileged sim state (what a teleoperator sees). Returns when done or after giving up."""
+    L, R = 0, 1
+    grip = [-1.0, -1.0]
+
+    def base():
+        a = np.zeros(ACTION_DIM)
+        a[4], a[9] = grip
+        return a
+
+    def move(arm, target_fn, speed=0.8, tol=0.003, yaw_tol=0.03, max_steps=60):
+        """Drive arm's target toward target_fn() -> (pos, yaw); True when the measured pinch is within tol."""
+        for _ in range(max_steps):
+            pos, yaw = target_fn()
+            a = base()
+            o = 5 * arm
+            a[o:o + 3] = np.clip((pos - env._p_cmd[arm]) / DPOS_SCALE, -speed, speed)
+            a[o + 3] = np.clip(wrap(yaw - env._yaw_cmd[arm]) / DYAW_SCALE, -1, 1)
+            if noise.action_std > 0:
+                a[o:o + 4] += rng.normal(0.0, noise.action_std, 4)
+            yield np.clip(a, -1.0, 1.0)
+            p, y = env.pinch_pose(arm)
+            if np.linalg.norm(pos - p) < tol and abs(wrap(yaw - y)) < yaw_tol:
+                return True
+        return False
+
+    def wait(n):
+        for _ in range(n):
+            yield base()
+
+    def set_grip(arm, g, n=3):
+        grip[arm] = g
+        yield from wait(n)
+
+    def cur(arm):
+        return env.pinch_pose(arm)
+
+    def grasp(arm, obj, site, lift_to):
+        """Top-down grasp of obj at site, then lift the pinch to absolute height lift_to."""
+        for _ in range(noise.max_retries + 1):
+            err = np.r_[rng.normal(0, noise.grasp_xy_std, 2), 0.0] if noise.grasp_xy_std else np.zeros(3)
+            if obj == "lid":
+                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[arm])
+            elif obj == "case":
+                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[arm])
+            else:
+                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose(obj)[1]), env._yaw_cmd[arm])
+            yield from set_grip(arm, -1.0, 1)
+            p0 = cur(arm)[0]
+            above = lambda: env.site_pos(site) + err + np.array([0, 0, 0.06])
+            if p0[2] < above()[2] - 0.01:  # first go up
+                yield from move(arm, lambda: (np.r_[p0[:2], above()[2]], env._yaw_cmd[arm]), tol=0.01)
+            yield from move(arm, lambda: (above(), yaw_fn()), tol=0.006, max_steps=80)
+            yield from move(arm, lambda: (env.site_pos(site) + err, yaw_fn()), speed=0.4, tol=0.002, max_steps=40)
+            yield from set_grip(arm, 1.0, 2)
+            if env.held(arm) == obj:
+                if lift_to is not None:
+                    pl = cur(arm)[0]
+                    yield from move(arm, lambda: (np.r_[pl[:2], lift_to], env._yaw_cmd[arm]), speed=0.6, tol=0.005)
+                return True
+            yield from set_grip(arm, -1.0, 1)
+            pu = cur(arm)[0]
+            yield from move(arm, lambda: (pu + np.array([0, 0, 0.04]), env._yaw_cmd[arm]), tol=0.01, max_steps=10)
+        return False
+
+    def lid_arc(arm, theta_goal, dtheta=0.1):
+        """With the tab held, sweep the lid to theta_goal along its arc."""
+        off = cur(arm)[0] - env.site_pos("lid_tab")
+        yaw = env._yaw_cmd[arm]
+        th = env.lid_angle()
+        n = int(np.ceil(abs(theta_goal - th) / dtheta))
+        for k in range(1, n + 1):
+            t = th + (theta_goal - th) * k / n
+            yield from move(arm, lambda: (env.lid_tab_world(t) + off, yaw), speed=1.0, tol=0.006, max_steps=4)
+        yield from move(arm, lambda: (env.lid_tab_world(theta_goal) + off, yaw), tol=0.004, max_steps=10)
+
+    def operate_lid(arm, goal, ok):
+        for _ in range(noise.max_retries + 1):
+            if (yield from grasp(arm, "lid", "lid_tab", None)):
+                yield from lid_arc(arm, goal)
+                yield from set_grip(arm, -1.0, 2)
+            pu = cur(arm)[0]
+            yield from move(arm, lambda: (pu + np.array([0, 0, 0.05]), env._yaw_cmd[arm]), tol=0.01, max_steps=10)
+            if ok():
+                return True
+        return False
+
+    def insert(arm, side):
+        """Align the held pod over its slot (with per-attempt perception error), descend, release."""
+        pod = f"pod_{side}"
+        for _ in range(noise.max_retries + 1):
+            if env.held(arm) != pod:
+                return False
+            ph, yh = cur(arm)
+            pp, Rp = env.body_pose(pod)
+            off = rotz(-yh) @ (pp - ph)  # pod centre in the hand-yaw frame
+            dyaw = nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), mat_yaw(Rp)) - mat_yaw(Rp)
+            e_xy = rng.normal(0, noise.insert_xy_std, 2) if noise.insert_xy_std else np.zeros(2)
+            e_yaw = rng.normal(0, noise.insert_yaw_std) if noise.insert_yaw_std else 0.0
+            yaw_t = env._yaw_cmd[arm] + dyaw + e_yaw
+            yaw_t = yh + dyaw + e_yaw
+
+            def tgt(dz):
+                sp, _ = env.slot_world(side)
+                q = sp + np.r_[e_xy, 0.0] + np.array([0, 0, dz])
+                return q - rotz(yaw_t) @ off, yaw_t
+
+            rim = CASE_H - CASE_FLOOR - POD_HALF[2]  # pod-centre height above seated when its bottom is at the rim
+            yield from move(arm, lambda: tgt(rim + 0.04), tol=0.008, max_steps=60)
+            yield from move(arm, lambda: tgt(rim + 0.012), speed=0.4, tol=0.0015, yaw_tol=0.01, max_steps=40)
+            yield from move(arm, lambda: tgt(rim - 0.012), speed=0.25, tol=0.002, max_steps=12)
+            if pod_in_case(env.data, env.ids, side)[2] < rim - 0.006:  # pod entered the pocket
+                yield from set_grip(arm, -1.0, 4)
+                pu = cur(arm)[0]
+                yield from move(arm, lambda: (pu + np.array([0, 0, 0.06]), env._yaw_cmd[arm]), tol=0.01, max_steps=12)
+                return pod_seated(env.data, env.ids, side)
+            yield from move(arm, lambda: tgt(rim + 0.02), speed=0.5, tol=0.004, max_steps=15)  # back off, re-aim
+        return False
+
+    # ---- stage 1: left arm grasps the case and lifts it 3 cm
+    if not (yield from grasp(L, "case", "case_grasp", CASE_H / 2 + 0.03)):
+        return
+    # ---- stage 2: right arm opens the lid
+    if not (yield from operate_lid(R, LID_OPEN_GOAL, lambda: env.lid_angle() > LID_OPEN_THRESH)):
+        return
+    # ---- stages 3-6: right arm grasps and inserts R then L pod
+    for side in ("R", "L"):
+        for _ in range(noise.max_retries + 1):
+            if pod_seated(env.data, env.ids, side):
+                break
+            if env.held(R) != f"pod_{side}":
+                if not (yield from grasp(R, f"pod_{side}", f"pod_{side}_grasp", 0.17)):
+                    continue
+            yield from insert(R, side)
+        if not pod_seated(env.data, env.ids, side):
+            return
+    # ---- stage 7: right arm closes the lid
+    if not (yield from operate_lid(R, 0.0, lambda: env.lid_angle() < LID_CLOSED_THRESH)):
+        return
+    # ---- stage 8: left arm places the case on the pad and lets go
+    pr = cur(R)[0]
+    yield from move(R, lambda: (np.r_[pr[:2] + np.array([0, -0.1]), 0.25], env._yaw_cmd[R]), tol=0.02, max_steps=15)
+    cp = env.body_pose("case")[0]
+    off = cur(L)[0] - cp
+    yield from move(L, lambda: (np.r_[PLACE_POS, 0.03] + off, env._yaw_cmd[L]), tol=0.005, max_steps=60)
+    yield from move(L, lambda: (np.r_[PLACE_POS, 0.001] + off, env._yaw_cmd[L]), speed=0.3, tol=0.003, max_steps=20)
+    yield from set_grip(L, -1.0, 3)
+    pl = cur(L)[0]
+    yield from move(L, lambda: (pl + np.array([0, 0, 0.08]), env._yaw_cmd[L]), tol=0.01, max_steps=15)
+    yield from wait(3)
+
+
+def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record: bool = True,
+             frame_cb=None) -> dict:
+    """Roll out the scripted demonstrator for one episode from reset(seed=seed).
+    Returns dict with arrays obs, actions, rewards, stages, next_stages (if record) and summary fields."""
+    noise = DemoNoise() if noise is None else noise
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng([seed, 12345])
+    script = demo_script(env, noise, rng)
+    O, A, Rw, S, S2 = [], [], [], [], []
+    terminated = truncated = False
+    if frame_cb:
+        frame_cb(env, info)
+    for a in script:
+        stage0 = info["stage"]
+        obs2, r, terminated, truncated, info = env.step(a)
+        if record:
+            O.append(obs if env.obs_mode == "state" else obs["state"])
+            A.append(a.astype(np.float32))
+            Rw.append(r)
+            S.append(stage0)
+            S2.append(info["stage"])
+        if frame_cb:
+            frame_cb(env, info)
+        obs = obs2
+        if terminated or truncated:
+            break
+    out = {"success": bool(info["success"]), "max_stage": int(info["max_stage"]), "steps": int(info["t"]),
+           "stage_reached": info["stage_reached"].copy(), "unstable": bool(info["unstable"]),
+           "terminated": bool(terminated)}
+    if record:
+        out.update(obs=np.asarray(O, np.float32).reshape(-1, OBS_DIM if env.obs_mode == "state" else PROPRIO_DIM),
+                   actions=np.asarray(A, np.float32).reshape(-1, ACTION_DIM),
+                   rewards=np.asarray(Rw, np.float32), stages=np.asarray(S, np.int8),
+                   next_stages=np.asarray(S2, np.int8))
+    return out
