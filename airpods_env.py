@@ -268,7 +268,7 @@ def _arm_xml(p: str, base, rgba: str) -> str:
                   <body name="{p}hand" pos="0 0 0.107" quat="0.9238795 0 0 -0.3826834" gravcomp="1">
                     <inertial pos="0 0 0.03" mass="0.73" diaginertia="0.001 0.0025 0.0017"/>
                     <geom type="box" size="0.02 0.09 0.025" pos="0 0 0.03"/>
-                    <site name="{p}pinch" pos="0 0 0.1034" size="0.004" rgba="1 0 0 1" group="2"/>
+                    <site name="{p}pinch" pos="0 0 0.1034" size="0.004" rgba="1 0 0 1" group="4"/>
                     <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24" fovy="75"/>
                     <body name="{p}finger_a" pos="0 0 0.0584" gravcomp="1">
                       <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2" armature="0.01"/>
@@ -307,9 +307,9 @@ def _case_xml() -> str:
   <body name="case" pos="{_f(sx, sy, 0)}">
     <freejoint name="case_free"/>
     {''.join(walls)}
-    <site name="case_grasp" pos="{_f(CASE_GRASP_X, 0, H / 2)}" size="0.003" group="2"/>
-    <site name="slot_R" pos="{_f(SLOT_X['R'], 0, F)}" size="0.003" group="2"/>
-    <site name="slot_L" pos="{_f(SLOT_X['L'], 0, F)}" size="0.003" group="2"/>
+    <site name="case_grasp" pos="{_f(CASE_GRASP_X, 0, H / 2)}" size="0.003" group="4"/>
+    <site name="slot_R" pos="{_f(SLOT_X['R'], 0, F)}" size="0.003" group="4"/>
+    <site name="slot_L" pos="{_f(SLOT_X['L'], 0, F)}" size="0.003" group="4"/>
     <body name="lid" pos="{_f(*HINGE)}">
       <joint name="lid_hinge" type="hinge" axis="-1 0 0" range="{_f(*LID_RANGE)}" limited="true"
              frictionloss="0.02" damping="0.002" armature="0.0002"/>
@@ -317,7 +317,7 @@ def _case_xml() -> str:
             class="obj"/>
       <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001" rgba="0.3 0.5 0.9 1"
             class="obj"/>
-      <site name="lid_tab" pos="{_f(*TAB)}" size="0.003" group="2"/>
+      <site name="lid_tab" pos="{_f(*TAB)}" size="0.003" group="4"/>
     </body>
   </body>"""
 
@@ -329,7 +329,7 @@ def _pod_xml(side: str) -> str:
   <body name="pod_{side}" pos="{_f(x, y, TRAY_TOP + POD_HALF[2])}">
     <freejoint name="pod_{side}_free"/>
     <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}" class="obj"/>
-    <site name="pod_{side}_grasp" pos="0 0 0.01" size="0.003" group="2"/>
+    <site name="pod_{side}_grasp" pos="0 0 0.01" size="0.003" group="4"/>
   </body>"""
 
 
@@ -349,7 +349,7 @@ def build_mjcf() -> str:
     for arm in ARMS:
         for obj in ("case", "pod_R", "pod_L"):
             eqs.append(f'<weld name="{arm}_{obj}" body1="{arm}_hand" body2="{obj}" active="false" '
-                       f'relpose="0 0 0 1 0 0 0" solref="0.01 1"/>')
+                       f'relpose="0 0 0 1 0 0 0" solref="0.004 1" solimp="0.99 0.995 0.001"/>')
         eqs.append(f'<connect name="{arm}_lid" body1="{arm}_hand" body2="lid" anchor="0 0 0" active="false" '
                    f'solref="0.02 1"/>')
     acts = []
@@ -377,7 +377,7 @@ def build_mjcf() -> str:
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
-    <camera name="front" pos="1.15 0 0.55" xyaxes="{_look_at((1.15, 0, 0.55), (0.45, 0, 0.0))}" fovy="45"/>
+    <camera name="front" pos="1.25 0 0.75" xyaxes="{_look_at((1.25, 0, 0.75), (0.42, 0, 0.0))}" fovy="45"/>
     <camera name="top" pos="0.5 0 1.1" xyaxes="0 1 0 -1 0 0" fovy="45"/>
     <geom name="table" type="box" size="0.6 0.7 0.02" pos="0.45 0 -0.02" material="wood"/>
     <geom name="tray" type="box" size="0.045 0.065 {TRAY_TOP / 2}" pos="{_f(tx, ty, TRAY_TOP / 2)}"
@@ -879,22 +879,29 @@ class DemoNoise:
     """additive N(0, std) on the moving arm's normalised motion dims (x, y, z, yaw), every step"""
     grasp_xy_std: float = 0.002
     """m, per-attempt error of the perceived grasp point (grasp radius is 8-12 mm)"""
-    insert_xy_std: float = 0.0012
+    insert_xy_std: float = 0.0015
     """m, per-attempt error of the perceived slot position (clearance is 1.5 mm per side)"""
-    insert_yaw_std: float = 0.04
+    insert_yaw_std: float = 0.05
     """rad, per-attempt error of the perceived slot yaw (tolerance about 0.13 rad)"""
     max_retries: int = 3
     """retries per sub-task (grasp, insertion attempt, lid) before the demonstrator gives up"""
+    insert_bias_xy: tuple = (0.0, 0.0)
+    """m, systematic slot-position error in the case frame (x, y), for clearance tests and sweeps"""
+    insert_bias_yaw: float = 0.0
+    """rad, systematic slot-yaw error"""
 
     @classmethod
-    def off(cls) -> "DemoNoise":
-        return cls(action_std=0.0, grasp_xy_std=0.0, insert_xy_std=0.0, insert_yaw_std=0.0)
+    def off(cls, **kw) -> "DemoNoise":
+        return cls(**{**dict(action_std=0.0, grasp_xy_std=0.0, insert_xy_std=0.0, insert_yaw_std=0.0), **kw})
 
 
-def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator):
+def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, stats: dict | None = None):
     """Generator of actions (10,) for one episode: left arm holds/places the case, right arm does the rest.
-    Closed loop on privileged sim state (what a teleoperator sees). Returns when done or after giving up."""
+    Closed loop on privileged sim state (what a teleoperator sees). Returns when done or after giving up.
+    `stats` (optional dict) is filled with attempt counters: grasp_<obj>, insert_<side>, insert_<side>_ok."""
     L, R = 0, 1
+    stats = {} if stats is None else stats
+    count = lambda k: stats.__setitem__(k, stats.get(k, 0) + 1)
     grip = [-1.0, -1.0]
 
     def base():
@@ -932,6 +939,7 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator):
     def grasp(arm, obj, site, lift_to):
         """Top-down grasp of obj at site, then lift the pinch to absolute height lift_to."""
         for _ in range(noise.max_retries + 1):
+            count(f"grasp_{obj}")
             err = np.r_[rng.normal(0, noise.grasp_xy_std, 2), 0.0] if noise.grasp_xy_std else np.zeros(3)
             if obj == "lid":
                 yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[arm])
@@ -985,13 +993,14 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator):
         for _ in range(noise.max_retries + 1):
             if env.held(arm) != pod:
                 return False
+            count(f"insert_{side}")
             ph, yh = cur(arm)
             pp, Rp = env.body_pose(pod)
             off = rotz(-yh) @ (pp - ph)  # pod centre in the hand-yaw frame
             dyaw = nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), mat_yaw(Rp)) - mat_yaw(Rp)
             e_xy = rng.normal(0, noise.insert_xy_std, 2) if noise.insert_xy_std else np.zeros(2)
-            e_yaw = rng.normal(0, noise.insert_yaw_std) if noise.insert_yaw_std else 0.0
-            yaw_t = env._yaw_cmd[arm] + dyaw + e_yaw
+            e_xy = e_xy + rotz(mat_yaw(env.body_pose("case")[1]))[:2, :2] @ np.asarray(noise.insert_bias_xy, float)
+            e_yaw = (rng.normal(0, noise.insert_yaw_std) if noise.insert_yaw_std else 0.0) + noise.insert_bias_yaw
             yaw_t = yh + dyaw + e_yaw
 
             def tgt(dz):
@@ -999,11 +1008,17 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator):
                 q = sp + np.r_[e_xy, 0.0] + np.array([0, 0, dz])
                 return q - rotz(yaw_t) @ off, yaw_t
 
-            rim = CASE_H - CASE_FLOOR - POD_HALF[2]  # pod-centre height above seated when its bottom is at the rim
+            rim = CASE_H - CASE_FLOOR  # pod height above its seated pose when its bottom is level with the rim
             yield from move(arm, lambda: tgt(rim + 0.04), tol=0.008, max_steps=60)
-            yield from move(arm, lambda: tgt(rim + 0.012), speed=0.4, tol=0.0015, yaw_tol=0.01, max_steps=40)
-            yield from move(arm, lambda: tgt(rim - 0.012), speed=0.25, tol=0.002, max_steps=12)
+            yield from move(arm, lambda: tgt(rim + 0.008), speed=0.4, tol=0.001, yaw_tol=0.01, max_steps=40)
+            # descend, never commanding the pod more than 4 mm below where it is (do not force a jammed pod)
+            for _ in range(15):
+                if pod_in_case(env.data, env.ids, side)[2] < rim - 0.008:
+                    break
+                yield from move(arm, lambda: tgt(max(rim - 0.012, pod_in_case(env.data, env.ids, side)[2] - 0.004)),
+                                speed=0.25, tol=0.0, max_steps=1)
             if pod_in_case(env.data, env.ids, side)[2] < rim - 0.006:  # pod entered the pocket
+                count(f"insert_{side}_ok")
                 yield from set_grip(arm, -1.0, 4)
                 pu = cur(arm)[0]
                 yield from move(arm, lambda: (pu + np.array([0, 0, 0.06]), env._yaw_cmd[arm]), tol=0.01, max_steps=12)
@@ -1051,7 +1066,8 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
     noise = DemoNoise() if noise is None else noise
     obs, info = env.reset(seed=seed)
     rng = np.random.default_rng([seed, 12345])
-    script = demo_script(env, noise, rng)
+    stats = {}
+    script = demo_script(env, noise, rng, stats)
     O, A, Rw, S, S2 = [], [], [], [], []
     terminated = truncated = False
     if frame_cb:
@@ -1072,10 +1088,259 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
             break
     out = {"success": bool(info["success"]), "max_stage": int(info["max_stage"]), "steps": int(info["t"]),
            "stage_reached": info["stage_reached"].copy(), "unstable": bool(info["unstable"]),
-           "terminated": bool(terminated)}
+           "terminated": bool(terminated), "attempts": stats}
     if record:
         out.update(obs=np.asarray(O, np.float32).reshape(-1, OBS_DIM if env.obs_mode == "state" else PROPRIO_DIM),
                    actions=np.asarray(A, np.float32).reshape(-1, ACTION_DIM),
                    rewards=np.asarray(Rw, np.float32), stages=np.asarray(S, np.int8),
                    next_stages=np.asarray(S2, np.int8))
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Datasets
+# ----------------------------------------------------------------------------------------------------
+DATASET_FORMAT = "airpods_demos/v1"
+_STEP_KEYS = {"obs": (np.float32, (OBS_DIM,)), "actions": (np.float32, (ACTION_DIM,)), "rewards": (np.float32, ()),
+              "stages": (np.int8, ()), "next_stages": (np.int8, ()), "terminals": (np.bool_, ()),
+              "timeouts": (np.bool_, ()), "episode_ids": (np.int32, ()), "episode_starts": (np.bool_, ())}
+_EP_KEYS = {"episode_seeds": np.int64, "episode_lengths": np.int32, "episode_success": np.bool_,
+            "episode_max_stage": np.int8}
+
+
+def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int) -> dict:
+    return {"format": DATASET_FORMAT, "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "obs_layout": OBS_LAYOUT,
+            "action_layout": "per arm [left, right]: dx, dy, dz, dyaw, gripper(>0 close)",
+            "dpos_scale_m": DPOS_SCALE, "dyaw_scale_rad": DYAW_SCALE, "control_hz": CONTROL_HZ,
+            "substeps": SUBSTEPS, "physics_dt": PHYSICS_DT, "max_steps": MAX_STEPS, "clearance_m": CLEARANCE,
+            "stage_names": list(STAGE_NAMES), "noise": dataclasses.asdict(noise), "n_episodes": n_episodes,
+            "seed0": seed0, "mujoco_version": mujoco.__version__}
+
+
+def generate_dataset(out: str, episodes: int = 80, seed0: int = 0, noise: DemoNoise | None = None,
+                     verbose: bool = True) -> dict:
+    """Roll out `episodes` scripted demonstrations (seeds seed0 .. seed0+episodes-1) and write `out` (.npz)
+    plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success)."""
+    noise = DemoNoise() if noise is None else noise
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    env = AirPodsEnv()
+    cols = {k: [] for k in _STEP_KEYS}
+    eps = {k: [] for k in _EP_KEYS}
+    t0 = time.time()
+    for e in range(episodes):
+        seed = seed0 + e
+        r = run_demo(env, seed, noise)
+        n = len(r["actions"])
+        cols["obs"].append(r["obs"])
+        cols["actions"].append(r["actions"])
+        cols["rewards"].append(r["rewards"])
+        cols["stages"].append(r["stages"])
+        cols["next_stages"].append(r["next_stages"])
+        term = np.zeros(n, bool)
+        tout = np.zeros(n, bool)
+        (term if r["terminated"] else tout)[-1] = True
+        cols["terminals"].append(term)
+        cols["timeouts"].append(tout)
+        cols["episode_ids"].append(np.full(n, e, np.int32))
+        st = np.zeros(n, bool)
+        st[0] = True
+        cols["episode_starts"].append(st)
+        eps["episode_seeds"].append(seed)
+        eps["episode_lengths"].append(n)
+        eps["episode_success"].append(r["success"])
+        eps["episode_max_stage"].append(r["max_stage"])
+        if verbose and ((e + 1) % 10 == 0 or e + 1 == episodes):
+            sr = np.mean(eps["episode_success"])
+            print(f"[generate] {e + 1}/{episodes} episodes, success so far {sr:.0%}, "
+                  f"{time.time() - t0:.0f}s elapsed", flush=True)
+    arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
+    arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in eps.items()})
+    meta = dataset_metadata(noise, episodes, seed0)
+    meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
+                generation_seconds=round(time.time() - t0, 1))
+    arrays["meta_json"] = np.array(json.dumps(meta))
+    d = os.path.dirname(os.path.abspath(out))
+    os.makedirs(d, exist_ok=True)
+    np.savez_compressed(out, **arrays)
+    with open(os.path.splitext(out)[0] + ".json", "w") as f:
+        json.dump(meta, f, indent=1)
+    return meta
+
+
+def load_dataset(path: str) -> dict:
+    """Load and validate a dataset written by generate_dataset. Returns a dict of arrays plus "meta" (dict).
+    Raises ValueError with a one-line message on a missing, corrupt or inconsistent file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such dataset file") from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from None
+    missing = [k for k in list(_STEP_KEYS) + list(_EP_KEYS) + ["meta_json"] if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing arrays {missing}")
+    try:
+        meta = json.loads(str(data.pop("meta_json")))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: meta_json is not valid JSON ({e})") from None
+    if meta.get("format") != DATASET_FORMAT:
+        raise ValueError(f"{path}: format {meta.get('format')!r}, expected {DATASET_FORMAT!r}")
+    if meta.get("obs_dim") != OBS_DIM or meta.get("action_dim") != ACTION_DIM:
+        raise ValueError(f"{path}: obs/action dim {meta.get('obs_dim')}/{meta.get('action_dim')} do not match "
+                         f"this env ({OBS_DIM}/{ACTION_DIM})")
+    N = len(data["actions"])
+    for k, (dt, tail) in _STEP_KEYS.items():
+        a = data[k]
+        if a.shape != (N,) + tail:
+            raise ValueError(f"{path}: {k} has shape {a.shape}, expected {(N,) + tail}")
+        if a.dtype != dt:
+            raise ValueError(f"{path}: {k} has dtype {a.dtype}, expected {np.dtype(dt)}")
+    E = len(data["episode_lengths"])
+    for k, dt in _EP_KEYS.items():
+        if data[k].shape != (E,) or data[k].dtype != dt:
+            raise ValueError(f"{path}: {k} has shape {data[k].shape} dtype {data[k].dtype}, expected ({E},) {np.dtype(dt)}")
+    for k in ("obs", "actions", "rewards"):
+        if not np.all(np.isfinite(data[k])):
+            raise ValueError(f"{path}: {k} contains NaN or inf")
+    if np.abs(data["actions"]).max(initial=0) > 1.0:
+        raise ValueError(f"{path}: actions outside [-1, 1]")
+    if int(data["episode_lengths"].sum()) != N or np.any(data["episode_lengths"] <= 0):
+        raise ValueError(f"{path}: episode_lengths sum to {int(data['episode_lengths'].sum())}, expected N={N}")
+    ids = np.repeat(np.arange(E, dtype=np.int32), data["episode_lengths"])
+    if not np.array_equal(ids, data["episode_ids"]):
+        raise ValueError(f"{path}: episode_ids are inconsistent with episode_lengths")
+    starts = np.zeros(N, bool)
+    starts[np.r_[0, np.cumsum(data['episode_lengths'])[:-1]]] = True
+    if not np.array_equal(starts, data["episode_starts"]):
+        raise ValueError(f"{path}: episode_starts are inconsistent with episode_lengths")
+    if np.any(data["stages"] < 0) or np.any(data["stages"] > 8) or np.any(data["next_stages"] > 8):
+        raise ValueError(f"{path}: stage labels outside 0..8")
+    data["meta"] = meta
+    return data
+
+
+def replay_episode(data: dict, episode: int, env: AirPodsEnv | None = None, frame_cb=None) -> np.ndarray:
+    """Re-simulate one stored episode from its seed and actions (the sim is deterministic); returns the
+    re-simulated state observations (T, 48). Use env=AirPodsEnv(obs_mode="pixels") or frame_cb for pixels."""
+    env = env or AirPodsEnv()
+    start = int(np.r_[0, np.cumsum(data["episode_lengths"])][episode])
+    acts = data["actions"][start:start + int(data["episode_lengths"][episode])]
+    obs, info = env.reset(seed=int(data["episode_seeds"][episode]))
+    out = []
+    for a in acts:
+        out.append(env._state_vector())
+        obs, _, te, tr, info = env.step(a)
+        if frame_cb:
+            frame_cb(env, info)
+    return np.asarray(out, np.float32)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Demo table, media, CLI
+# ----------------------------------------------------------------------------------------------------
+def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, verbose: bool = True) -> dict:
+    """Per-stage success of the scripted demonstrator: fraction of episodes that reached stage k (with retries)."""
+    noises = noises or {"default": DemoNoise(), "off": DemoNoise.off()}
+    env = AirPodsEnv()
+    out = {}
+    for name, noise in noises.items():
+        reached, steps, t0 = [], [], time.time()
+        for s in range(seeds):
+            r = run_demo(env, seed0 + s, noise, record=False)
+            reached.append(r["stage_reached"])
+            steps.append(r["steps"])
+            if verbose and (s + 1) % 10 == 0:
+                print(f"[demo-table] noise={name}: {s + 1}/{seeds} seeds, {time.time() - t0:.0f}s", file=sys.stderr,
+                      flush=True)
+        reached = np.asarray(reached)
+        out[name] = {"per_stage": reached.mean(0), "overall": float(reached[:, 7].mean()),
+                     "avg": float(reached.mean()), "mean_steps": float(np.mean(steps)), "n": seeds}
+    return out
+
+
+def format_demo_table(tab: dict) -> str:
+    hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps"]
+    lines = ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+    for name, r in tab.items():
+        cells = [f"{name} (n={r['n']})"] + [f"{100 * v:.0f}%" for v in r["per_stage"]]
+        cells += [f"{100 * r['overall']:.0f}%", f"{100 * r['avg']:.1f}%", f"{r['mean_steps']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def make_media(out: str, seed: int = 0, noise: DemoNoise | None = None, every: int = 2, size=(240, 320)) -> dict:
+    """Render one full scripted demonstration: an animated GIF (front | left wrist | right wrist) when `out`
+    ends in .gif, and always a contact-sheet PNG next to it (out with _sheet.png)."""
+    from PIL import Image, ImageDraw
+
+    env = AirPodsEnv(render_size=size)
+    frames = []
+    step = [0]
+
+    def cb(e, info):
+        if step[0] % every == 0 or info["success"]:
+            h, w = size
+            f = e.render("front")
+            wl = e.render_camera("left_wrist", h // 2, w // 2)
+            wr = e.render_camera("right_wrist", h // 2, w // 2)
+            tile = np.concatenate([f, np.concatenate([wl, wr], 0)], 1)
+            im = Image.fromarray(tile)
+            ImageDraw.Draw(im).text((4, 4), f"t={info['t'] / CONTROL_HZ:4.1f}s stage {info['stage']}/8", fill=(255, 255, 0))
+            frames.append(im)
+        step[0] += 1
+
+    r = run_demo(env, seed, noise, record=False, frame_cb=cb)
+    env.close()
+    base = os.path.splitext(out)[0]
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    if out.lower().endswith(".gif"):
+        frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 * every / CONTROL_HZ), loop=0)
+    idx = np.linspace(0, len(frames) - 1, 12).round().astype(int)
+    w, h = frames[0].size
+    sheet = Image.new("RGB", (4 * w, 3 * h))
+    for k, i in enumerate(idx):
+        sheet.paste(frames[i], ((k % 4) * w, (k // 4) * h))
+    sheet_path = base + "_sheet.png"
+    sheet.save(sheet_path)
+    return {"frames": len(frames), "success": r["success"], "max_stage": r["max_stage"], "steps": r["steps"],
+            "gif": out if out.lower().endswith(".gif") else None, "sheet": sheet_path}
+
+
+def _noise_from_args(a) -> DemoNoise:
+    return DemoNoise.off() if a.noise == "off" else DemoNoise()
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Dual-arm AirPods assembly env (flowdpg, Sec. 4).")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="write a scripted-demonstration dataset (.npz + .json)")
+    g.add_argument("--episodes", type=int, default=80)
+    g.add_argument("--out", default="data/airpods_demos.npz")
+    g.add_argument("--seed0", type=int, default=0)
+    g.add_argument("--noise", choices=["default", "off"], default="default")
+    t = sub.add_parser("demo-table", help="per-stage success of the scripted demonstrator")
+    t.add_argument("--seeds", type=int, default=50)
+    t.add_argument("--seed0", type=int, default=1000)
+    me = sub.add_parser("media", help="GIF + contact sheet of one full demonstration")
+    me.add_argument("--out", default="demo.gif")
+    me.add_argument("--seed", type=int, default=0)
+    me.add_argument("--noise", choices=["default", "off"], default="default")
+    a = p.parse_args(argv)
+    if a.cmd == "generate":
+        t0 = time.time()
+        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a))
+        print(f"wrote {a.out}: {meta['n_steps']} steps, {a.episodes} episodes, success {meta['success_rate']:.0%}, "
+              f"{time.time() - t0:.1f}s")
+    elif a.cmd == "demo-table":
+        print(format_demo_table(demo_table(a.seeds, a.seed0)))
+    elif a.cmd == "media":
+        t0 = time.time()
+        r = make_media(a.out, a.seed, _noise_from_args(a))
+        print(f"wrote {r['gif'] or ''} {r['sheet']}: {r['frames']} frames, demo success={r['success']} "
+              f"(stage {r['max_stage']}/8, {r['steps']} steps), {time.time() - t0:.1f}s")
+
+
+if __name__ == "__main__":
+    main()
