@@ -753,13 +753,13 @@ class AirPodsEnv:
         self.physics_time += time.perf_counter() - t0
         self._t += 1
         unstable = self._check_unstable()
-        if not unstable:
-            self._maybe_disturb()
         si = self.stage_info()
-        reward = float(si.stage - self._stage) if not unstable else 0.0
-        self._stage = si.stage
         self._reached |= si.flags
         self._max_stage = max(self._max_stage, si.stage)
+        if not unstable and self._maybe_disturb(si):
+            si = self.stage_info()
+        reward = float(si.stage - self._stage) if not unstable else 0.0
+        self._stage = si.stage
         success = si.stage == 8 and not unstable
         terminated = bool(success or unstable)
         truncated = bool(self._t >= self.max_steps and not terminated)
@@ -788,11 +788,11 @@ class AirPodsEnv:
                 "disturbance_step": self._disturb_step, "t": self._t}
 
     # ---------------- disturbances ----------------
-    def _maybe_disturb(self):
+    def _maybe_disturb(self, st: StageInfo) -> bool:
+        """Fire the configured disturbance once, when its trigger condition holds. Returns True if it fired."""
         if self.disturbance is None or self._disturbed:
-            return
+            return False
         d, ids, rng = self.data, self.ids, self._np_random
-        st = self.stage_info()
         fire = False
         if self.disturbance == "regrasp":
             arm = held_by(d, ids, "pod_R")
@@ -822,6 +822,7 @@ class AirPodsEnv:
         if fire:
             self._disturbed, self._disturb_step = True, self._t
             mujoco.mj_forward(self.model, self.data)
+        return fire
 
     # ---------------- observations / rendering ----------------
     def _state_vector(self) -> np.ndarray:

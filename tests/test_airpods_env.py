@@ -1,0 +1,316 @@
+"""Tests for airpods_env.py (dual-arm AirPods assembly, paper Sec. 4). Run: pytest -q tests/test_airpods_env.py"""
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import airpods_env as E  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = E.AirPodsEnv()
+    yield e
+    e.close()
+
+
+def _run_until(env, pred, noise=None, seed=0, max_steps=400):
+    """Roll the noise-off demonstrator from reset(seed) until pred(info) holds; returns the last info."""
+    obs, info = env.reset(seed=seed)
+    script = E.demo_script(env, noise or E.DemoNoise.off(), np.random.default_rng(seed))
+    for _, a in zip(range(max_steps), script):
+        obs, r, term, trunc, info = env.step(a)
+        if pred(info):
+            return info
+        if term or trunc:
+            break
+    raise AssertionError(f"condition not reached; last stage {info['stage']}")
+
+
+# ---------------------------------------------------------------- API, spaces, determinism
+def test_spaces_and_obs_layout(env):
+    obs, info = env.reset(seed=3)
+    assert obs.shape == env.observation_space.shape == (E.OBS_DIM,) and obs.dtype == np.float32
+    assert env.action_space.shape == (10,)
+    a = env.action_space.sample(np.random.default_rng(0))
+    assert env.action_space.contains(a)
+    assert info["stage"] == 0 and info["stage_flags"].shape == (8,) and not info["stage_flags"].any()
+    lo, hi = E.OBS_LAYOUT["case_pos"]
+    np.testing.assert_allclose(obs[lo:hi], env.body_pose("case")[0], atol=1e-6)
+    assert abs(obs[E.OBS_LAYOUT["lid_angle"][0]] - env.lid_angle()) < 1e-6
+    # randomised within the documented ranges
+    cp = obs[lo:hi]
+    assert np.all(np.abs(cp[:2] - np.array(E.CASE_INIT)) <= E.CASE_RAND_XY + 1e-3)
+
+
+def test_seeded_determinism():
+    e1, e2 = E.AirPodsEnv(), E.AirPodsEnv()
+    traj = []
+    for e in (e1, e2):
+        obs, _ = e.reset(seed=7)
+        rng = np.random.default_rng(1)
+        seq = [obs]
+        for _ in range(25):
+            obs, *_ = e.step(rng.uniform(-1, 1, 10))
+            seq.append(obs)
+        traj.append(np.stack(seq))
+    np.testing.assert_array_equal(traj[0], traj[1])
+    o_other, _ = e1.reset(seed=8)
+    assert np.abs(o_other - traj[0][0]).max() > 1e-3  # a different seed gives a different scene
+    # reset(seed) on a used env reproduces the same start
+    o_again, _ = e1.reset(seed=7)
+    np.testing.assert_array_equal(o_again, traj[0][0])
+
+
+# ---------------------------------------------------------------- stage detector on hand-built states
+def _seat(env, side):
+    p, yaw = env.slot_world(side)
+    env.set_object_pose(f"pod_{side}", p + np.array([0, 0, 0.0002]), yaw=yaw)
+
+
+def test_stage_detector_hand_built_states():
+    env = E.AirPodsEnv()
+    env.reset(seed=0)
+    got = []
+
+    def check(expected):
+        env.forward()
+        si = env.stage_info()
+        got.append(si.stage)
+        assert si.stage == expected, (expected, si.predicates)
+        np.testing.assert_array_equal(si.flags, np.arange(8) < expected)
+
+    check(0)
+    env.attach(0, "case")                       # 1 grasp case
+    check(1)
+    env.set_lid(1.6)                            # 2 open case
+    check(2)
+    env.attach(1, "pod_R")                      # 3 grasp R pod
+    check(3)
+    env.detach(1)
+    _seat(env, "R")                             # 4 insert R pod
+    check(4)
+    env.attach(1, "pod_L")                      # 5 grasp L pod
+    check(5)
+    env.detach(1)
+    _seat(env, "L")                             # 6 insert L pod
+    check(6)
+    env.set_lid(0.0)                            # 7 close case
+    check(7)
+    env.detach(0)                               # released but not on the pad: 7 needs the case held -> 0
+    check(0)
+    yaw = E.mat_yaw(env.body_pose("case")[1])
+    env.set_object_pose("case", (*E.PLACE_POS, 0.0), yaw=yaw)  # 8 place case (pods move with it)
+    env.forward()
+    _seat(env, "R")
+    _seat(env, "L")
+    check(8)
+    # negative cases: a pod 3 mm off its pocket axis is not seated; L inserted without R is not progress
+    p, yaw = env.slot_world("R")
+    env.set_object_pose("pod_R", p + np.array([0.0, 0.0, 0.012]), yaw=yaw)  # 12 mm proud of the floor
+    check(0)
+    env.reset(seed=0)
+    env.attach(0, "case")
+    env.set_lid(1.6)
+    env.forward()
+    _seat(env, "L")
+    check(2)
+    assert got == [0, 1, 2, 3, 4, 5, 6, 7, 0, 8, 0, 2]
+
+
+# ---------------------------------------------------------------- physics: clearance and hinge
+@pytest.mark.parametrize("bias_xy,bias_yaw_deg,expect", [
+    ((0.0, 0.0), 0.0, True),        # aligned: goes in
+    ((0.001, 0.0), 0.0, True),      # within the 1.5 mm clearance
+    ((0.0025, 0.0), 0.0, False),    # beyond the clearance along the pod's thin axis
+    ((0.0, 0.0025), 0.0, False),    # beyond the clearance along the long axis
+    ((0.0, 0.0), 12.0, False),      # yaw beyond ~7 deg
+])
+def test_insertion_clearance(env, bias_xy, bias_yaw_deg, expect):
+    noise = E.DemoNoise.off(insert_bias_xy=bias_xy, insert_bias_yaw=np.deg2rad(bias_yaw_deg), max_retries=0)
+    r = E.run_demo(env, 0, noise, record=False)
+    assert r["stage_reached"][2], "R pod was not grasped"
+    assert bool(r["stage_reached"][3]) is expect
+    assert bool(E.pod_seated(env.data, env.ids, "R")) is expect
+
+
+def test_lid_hinge_limits_and_hold(env):
+    env.reset(seed=0)
+    env.attach(0, "case")  # the left arm holds the case still (weld keeps the current relative pose)
+    hold = np.zeros(10)
+    hold[4] = 1.0  # keep the left gripper closed
+    lid = env.ids.body["lid"]
+    lo, hi = E.LID_RANGE
+    Rc = env.body_pose("case")[1]
+    for sign, bound in ((+1, hi), (-1, lo)):
+        env.data.xfrc_applied[lid, 3:] = -sign * 0.05 * Rc[:, 0]  # 0.05 N m about the hinge (-x axis opens)
+        for _ in range(15):
+            env.step(hold)
+        ang = env.lid_angle()
+        assert abs(ang - bound) < 0.03, (sign, ang)
+    env.data.xfrc_applied[lid] = 0.0
+    # friction holds the lid half-open against gravity
+    env.set_lid(0.9)
+    env.forward()
+    for _ in range(20):
+        env.step(hold)
+    assert abs(env.lid_angle() - 0.9) < 0.02
+
+
+# ---------------------------------------------------------------- scripted demonstrator
+def test_demonstrator_noise_off_completes_all_stages(env):
+    res = [E.run_demo(env, 2000 + s, E.DemoNoise.off(), record=True) for s in range(10)]
+    ok = [r["success"] for r in res]
+    assert sum(ok) >= 9, [r["max_stage"] for r in res]
+    r = res[0]
+    assert r["actions"].shape == (r["steps"], 10) and np.abs(r["actions"]).max() <= 1.0
+    assert r["stages"][0] == 0 and r["next_stages"][-1] == 8
+    assert np.all(np.diff(r["stages"].astype(int)) >= 0)  # noise off: stages never undone
+
+
+def test_default_noise_makes_insertion_retries(env):
+    attempts, oks = 0, 0
+    for s in range(4):
+        r = E.run_demo(env, 3000 + s, E.DemoNoise(), record=False)
+        attempts += r["attempts"].get("insert_R", 0) + r["attempts"].get("insert_L", 0)
+        oks += r["attempts"].get("insert_R_ok", 0) + r["attempts"].get("insert_L_ok", 0)
+    assert attempts > oks, (attempts, oks)  # some insertion attempts fail and are retried
+
+
+# ---------------------------------------------------------------- disturbances
+def test_disturbance_regrasp():
+    env = E.AirPodsEnv(disturbance="regrasp")
+    info = _run_until(env, lambda i: i["disturbance_fired"])
+    assert env.held(1) is None and info["stage"] == 2
+    p = env.body_pose("pod_R")[0]
+    spot = np.array([E.TRAY_POS[0], E.TRAY_POS[1] + E.POD_TRAY_DY["R"]])
+    assert np.all(np.abs(p[:2] - spot) <= E.POD_RAND_XY + 1e-3) and abs(p[2] - (E.TRAY_TOP + E.POD_HALF[2])) < 2e-3
+
+
+def test_disturbance_reopen():
+    env = E.AirPodsEnv(disturbance="reopen")
+    info = _run_until(env, lambda i: i["disturbance_fired"])
+    assert info["stage_reached"][1]  # the lid had been opened ...
+    assert env.lid_angle() < E.LID_CLOSED_THRESH and info["stage"] == 1  # ... and is now closed
+
+
+def test_disturbance_reinsert():
+    env = E.AirPodsEnv(disturbance="reinsert")
+    info = _run_until(env, lambda i: i["disturbance_fired"])
+    assert info["stage_reached"][3] and info["stage"] < 4
+    assert not E.pod_seated(env.data, env.ids, "R")
+    assert env.body_pose("pod_R")[0][2] < E.POD_HALF[2] + 2e-3  # standing on the table
+
+
+def test_disturbance_adapt_grasp():
+    env = E.AirPodsEnv(disturbance="adapt_grasp")
+    before = {}
+
+    def pred(i):
+        if not i["disturbance_fired"]:
+            before["R"], before["L"] = env.body_pose("pod_R")[0], env.body_pose("pod_L")[0]
+        return i["disturbance_fired"]
+
+    info = _run_until(env, pred)
+    assert info["stage"] == 2 and env.held(1) is None
+    after_R, after_L = env.body_pose("pod_R")[0], env.body_pose("pod_L")[0]
+    assert np.linalg.norm(after_R[:2] - before["R"][:2]) > 0.03  # pods swapped spots in the tray
+    assert np.sign(after_R[1] - E.TRAY_POS[1]) == np.sign(E.POD_TRAY_DY["L"])
+
+
+def test_bad_disturbance_name():
+    with pytest.raises(ValueError, match="disturbance"):
+        E.AirPodsEnv(disturbance="shake")
+
+
+# ---------------------------------------------------------------- bad input, instability
+def test_bad_actions(env):
+    env.reset(seed=0)
+    for bad in (np.full(10, np.nan), np.r_[np.zeros(9), np.inf]):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.step(bad)
+    for bad in (np.zeros(9), np.zeros((2, 5)), np.zeros(11)):
+        with pytest.raises(ValueError, match="shape"):
+            env.step(bad)
+    with pytest.raises(ValueError):
+        env.step(["a"] * 10)
+    # out-of-range entries are clipped, and flagged
+    e2 = E.AirPodsEnv()
+    env.reset(seed=1)
+    e2.reset(seed=1)
+    big = np.zeros(10)
+    big[0], big[7] = 5.0, -3.0
+    o1, _, _, _, i1 = env.step(big)
+    o2, _, _, _, i2 = e2.step(np.clip(big, -1, 1))
+    assert i1["action_clipped"] and not i2["action_clipped"]
+    np.testing.assert_array_equal(o1, o2)
+
+
+def test_instability_is_detected(env):
+    env.reset(seed=0)
+    env.data.qvel[env.ids.free_dadr["pod_R"]:env.ids.free_dadr["pod_R"] + 3] = 1e9
+    obs, r, term, trunc, info = env.step(np.zeros(10))
+    assert info["unstable"] and term and not info["success"]
+    with pytest.raises(RuntimeError, match="unstable"):
+        env.step(np.zeros(10))
+    env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(np.zeros(10))
+    assert not info["unstable"] and not term
+
+
+def test_time_limit_truncates():
+    env = E.AirPodsEnv(max_steps=3)
+    env.reset(seed=0)
+    out = [env.step(np.zeros(10)) for _ in range(3)]
+    assert [o[3] for o in out] == [False, False, True] and not any(o[2] for o in out)
+
+
+# ---------------------------------------------------------------- dataset format
+def test_dataset_roundtrip_and_validation(tmp_path):
+    path = str(tmp_path / "demos.npz")
+    meta = E.generate_dataset(path, episodes=2, seed0=5, noise=E.DemoNoise.off(), verbose=False)
+    data = E.load_dataset(path)
+    N = meta["n_steps"]
+    assert data["obs"].shape == (N, E.OBS_DIM) and data["actions"].shape == (N, 10)
+    assert data["episode_starts"].sum() == 2 and list(data["episode_seeds"]) == [5, 6]
+    assert data["meta"]["clearance_m"] == E.CLEARANCE and os.path.exists(str(tmp_path / "demos.json"))
+    assert data["episode_success"].all() and data["terminals"].sum() == 2
+    # replaying the stored actions from the stored seed reproduces the stored observations
+    L0 = int(data["episode_lengths"][0])
+    np.testing.assert_allclose(E.replay_episode(data, 0), data["obs"][:L0], atol=1e-5)
+    # corrupt file
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(open(path, "rb").read()[:200])
+    with pytest.raises(ValueError, match="corrupt.npz"):
+        E.load_dataset(str(bad))
+    # mismatched obs dim
+    arrays = {k: v for k, v in np.load(path).items()}
+    arrays["obs"] = arrays["obs"][:, :47]
+    np.savez(tmp_path / "mismatch.npz", **arrays)
+    with pytest.raises(ValueError, match="obs has shape"):
+        E.load_dataset(str(tmp_path / "mismatch.npz"))
+    # inconsistent episode bookkeeping
+    arrays = {k: v for k, v in np.load(path).items()}
+    arrays["episode_lengths"] = arrays["episode_lengths"] + np.array([1, -1], np.int32)
+    np.savez(tmp_path / "lengths.npz", **arrays)
+    with pytest.raises(ValueError, match="episode_ids"):
+        E.load_dataset(str(tmp_path / "lengths.npz"))
+    with pytest.raises(ValueError, match="no such"):
+        E.load_dataset(str(tmp_path / "missing.npz"))
+
+
+# ---------------------------------------------------------------- pixels
+def test_pixel_observations():
+    env = E.AirPodsEnv(obs_mode="pixels", image_size=64)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"state", "front", "wrist_left", "wrist_right"}
+    assert obs["state"].shape == (E.PROPRIO_DIM,)
+    for k in ("front", "wrist_left", "wrist_right"):
+        assert obs[k].shape == (64, 64, 3) and obs[k].dtype == np.uint8
+        assert obs[k].std() > 5.0  # not a blank image
+    assert np.abs(obs["front"].astype(int) - obs["wrist_right"].astype(int)).mean() > 5.0
+    frame = env.render()
+    assert frame.shape == (480, 640, 3)
+    env.close()
