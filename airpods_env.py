@@ -119,6 +119,7 @@ MAX_STEPS = 600
 DPOS_SCALE = 0.02
 DYAW_SCALE = 0.15
 LEASH = 0.04
+IK_ITERS = 1  # DLS iterations per control step, warm-started from the previous joint target
 WORKSPACE_LO = np.array([0.20, -0.45, 0.008])
 WORKSPACE_HI = np.array([0.80, 0.45, 0.50])
 YAW_LIMIT = 2.0  # |yaw target| bound, rad (keeps joint 7 off its limits)
@@ -156,6 +157,9 @@ GRASP_YAW_TOL = np.deg2rad(20.0)
 HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2, None: 0.0}
 FINGER_OPEN = 0.04
 UNSTABLE_QVEL = 100.0
+_COS10, _COS30 = float(np.cos(np.deg2rad(10.0))), float(np.cos(np.deg2rad(30.0)))
+_WARN_IDS = (int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
+             int(mujoco.mjtWarning.mjWARN_BADQVEL))
 
 PANDA_RANGES = np.array([[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973], [-3.0718, -0.0698],
                          [-2.8973, 2.8973], [-0.0175, 3.7525], [-2.8973, 2.8973]])
@@ -449,7 +453,7 @@ def pod_seated(d: mujoco.MjData, ids: _Ids, side: str) -> bool:
     zc = d.xmat[ids.body["case"]].reshape(3, 3)[:, 2]
     zp = d.xmat[ids.body[f"pod_{side}"]].reshape(3, 3)[:, 2]
     return bool(abs(e[0]) < CLEARANCE + 0.001 and abs(e[1]) < CLEARANCE + 0.001 and -0.002 < e[2] < 0.006
-                and float(zc @ zp) > np.cos(np.deg2rad(10)))
+                and float(zc @ zp) > _COS10)
 
 
 def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids) -> StageInfo:
@@ -461,7 +465,7 @@ def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids) -> StageInfo:
     lid_open, lid_closed = lid > LID_OPEN_THRESH, lid < LID_CLOSED_THRESH
     r_held, l_held = held_by(d, ids, "pod_R") is not None, held_by(d, ids, "pod_L") is not None
     r_in, l_in = pod_seated(d, ids, "R"), pod_seated(d, ids, "L")
-    upright = float(d.xmat[cb].reshape(3, 3)[2, 2]) > np.cos(np.deg2rad(10))
+    upright = float(d.xmat[cb][8]) > _COS10
     placed = (not case_held and upright and float(d.xpos[cb][2]) < 0.004
               and float(np.hypot(*(d.xpos[cb][:2] - np.array(PLACE_POS)))) < PLACE_TOL)
     C = [True,
@@ -507,6 +511,7 @@ class AirPodsEnv:
         self._jacr = np.zeros((3, self.model.nv))
         self._q_lo = PANDA_RANGES[:, 0] + 0.01
         self._q_hi = PANDA_RANGES[:, 1] - 0.01
+        self._pinch_sid = [self.ids.site["left_pinch"], self.ids.site["right_pinch"]]
         self.action_space = Box(-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
         if obs_mode == "state":
             self.observation_space = Box(np.full(OBS_DIM, -np.inf, np.float32), np.full(OBS_DIM, np.inf, np.float32))
@@ -523,32 +528,41 @@ class AirPodsEnv:
 
     # ---------------- kinematics / IK ----------------
     def _target_rot(self, yaw: float) -> np.ndarray:
-        return rotz(yaw) @ np.diag([1.0, -1.0, -1.0])  # gripper z down, finger axis = -y rotated by yaw
+        c, s = np.cos(yaw), np.sin(yaw)  # = rotz(yaw) @ diag(1, -1, -1): gripper z down, yaw about world z
+        return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
     def _ik_iterate(self, q: np.ndarray, p_t: np.ndarray, yaw_t: np.ndarray, iters: int,
                     null_gain: float = 0.05) -> np.ndarray:
-        """DLS IK on the scratch MjData for both arms at once. q (2,7) warm start -> (2,7) joint targets."""
+        """DLS IK on the scratch MjData for both arms at once. q (2,7) warm start -> (2,7) joint targets.
+        dq = J^T (J J^T + lam^2 I)^-1 e  +  (I - J^+ J) k (q_home - q), e = [position error, rotation error]."""
         m, sd, ids = self.model, self._scratch, self.ids
         q = q.copy()
-        lam2 = 0.03 ** 2
+        lam2I = 0.03 ** 2 * np.eye(6)
+        J = np.empty((6, 7))
+        e = np.empty(6)
+        rhs = np.empty((6, 8))
+        Rts = [self._target_rot(y) for y in yaw_t]
         for _ in range(iters):
             sd.qpos[ids.arm_qadr.ravel()] = q.ravel()
             mujoco.mj_kinematics(m, sd)
             mujoco.mj_comPos(m, sd)
-            for i, arm in enumerate(ARMS):
-                sid = ids.site[f"{arm}_pinch"]
-                R = sd.site_xmat[sid].reshape(3, 3)
-                Rt = self._target_rot(yaw_t[i])
-                e = np.empty(6)
+            for i in range(2):
+                sid = self._pinch_sid[i]
+                M = Rts[i] @ sd.site_xmat[sid].reshape(3, 3).T  # rotation error, small-angle axis * sin(angle)
                 e[:3] = p_t[i] - sd.site_xpos[sid]
-                e[3:] = 0.5 * (np.cross(R[:, 0], Rt[:, 0]) + np.cross(R[:, 1], Rt[:, 1]) + np.cross(R[:, 2], Rt[:, 2]))
+                e[3] = 0.5 * (M[2, 1] - M[1, 2])
+                e[4] = 0.5 * (M[0, 2] - M[2, 0])
+                e[5] = 0.5 * (M[1, 0] - M[0, 1])
                 mujoco.mj_jacSite(m, sd, self._jacp, self._jacr, sid)
                 dadr = ids.arm_dadr[i]
-                J = np.vstack([self._jacp[:, dadr], self._jacr[:, dadr]])
-                A = np.linalg.solve(J @ J.T + lam2 * np.eye(6), np.column_stack([e, J]))
+                J[:3] = self._jacp[:, dadr]
+                J[3:] = self._jacr[:, dadr]
+                rhs[:, 0] = e
+                rhs[:, 1:] = J
+                A = np.linalg.solve(J @ J.T + lam2I, rhs)
                 dq = J.T @ A[:, 0]
                 if null_gain:
-                    n = null_gain * (self._home[i] - q[i]) if hasattr(self, "_home") else 0.0
+                    n = null_gain * (self._home[i] - q[i])
                     dq += n - J.T @ (A[:, 1:] @ n)
                 q[i] = np.clip(q[i] + dq, self._q_lo, self._q_hi)
         return q
@@ -656,7 +670,7 @@ class AirPodsEnv:
                 continue
             if obj != "lid":
                 Ro = d.xmat[ids.body[obj]].reshape(3, 3)
-                if Ro[2, 2] < np.cos(np.deg2rad(30)):
+                if Ro[2, 2] < _COS30:
                     continue  # not upright: no top-down grasp
                 if abs(float(Rh[:, 1] @ Ro[:, 0])) > np.sin(GRASP_YAW_TOL):
                     continue  # finger axis not along the object's y (grasp) axis
@@ -732,7 +746,7 @@ class AirPodsEnv:
             off = p - p_meas
             n = np.linalg.norm(off)
             self._p_cmd[i] = p if n <= LEASH else p_meas + off * (LEASH / n)
-            self._yaw_cmd[i] = np.clip(self._yaw_cmd[i] + u[3] * DYAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
+            self._yaw_cmd[i] = min(YAW_LIMIT, max(-YAW_LIMIT, self._yaw_cmd[i] + u[3] * DYAW_SCALE))
             # 2) gripper / grasp equalities
             close = u[4] > 0.0
             if close and not self._grip_closed[i]:
@@ -745,7 +759,7 @@ class AirPodsEnv:
             width = FINGER_OPEN if not close else HELD_HALF_WIDTH[self.held(i)]
             d.ctrl[ids.finger_act[i]] = width
         # 3) IK -> joint position targets
-        self._q_cmd = self._ik_iterate(self._q_cmd, self._p_cmd, self._yaw_cmd, iters=2)
+        self._q_cmd = self._ik_iterate(self._q_cmd, self._p_cmd, self._yaw_cmd, iters=IK_ITERS)
         d.ctrl[ids.arm_act.ravel()] = self._q_cmd.ravel()
         # 4) physics
         t0 = time.perf_counter()
@@ -770,14 +784,14 @@ class AirPodsEnv:
         return self._obs(), reward, terminated, truncated, info
 
     def _warn_count(self) -> int:
-        W = mujoco.mjtWarning
-        return sum(int(self.data.warning[w].number) for w in (W.mjWARN_BADQACC, W.mjWARN_BADQPOS, W.mjWARN_BADQVEL))
+        w = self.data.warning
+        return int(w[_WARN_IDS[0]].number) + int(w[_WARN_IDS[1]].number) + int(w[_WARN_IDS[2]].number)
 
     def _check_unstable(self) -> bool:
         d = self.data
-        bad = (not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel))
-               or self._warn_count() > self._warn0 or float(np.max(np.abs(d.qvel))) > UNSTABLE_QVEL)
-        return bool(bad)
+        vmax = float(np.max(np.abs(d.qvel)))
+        ok = vmax < UNSTABLE_QVEL and np.isfinite(np.sum(d.qpos))  # NaN fails both comparisons
+        return bool(not ok or self._warn_count() > self._warn0)
 
     def _info(self, si: StageInfo, clipped: bool) -> dict:
         return {"stage": si.stage, "stage_flags": si.flags.copy(), "stage_reached": self._reached.copy(),
