@@ -1088,11 +1088,12 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
     if frame_cb:
         frame_cb(env, info)
     for a in script:
+        a = a.astype(np.float32)  # step exactly what is stored, so stored episodes replay bit-for-bit
         stage0 = info["stage"]
         obs2, r, terminated, truncated, info = env.step(a)
         if record:
             O.append(obs if env.obs_mode == "state" else obs["state"])
-            A.append(a.astype(np.float32))
+            A.append(a)
             Rw.append(r)
             S.append(stage0)
             S2.append(info["stage"])
