@@ -1,0 +1,129 @@
+"""Benchmark (not a test): time and memory of one actor update, FlowDPG vs BPTT-DPG vs adjoint-DPG vs BC.
+
+    python bench_actor_update.py                         # CPU-sized DiT, T = 4, 12, 32
+    python bench_actor_update.py --preset paper --device cuda
+
+One update = forward, backward and AdamW step of the actor, on the same DiT, critic and batch.
+  bc       flow-matching BC (lambda = 0, no critic)
+  flowdpg  Eqs. (project)-(cons): one v_theta pass + one critic gradient, independent of T
+  bptt     vanilla DPG through T Euler steps (App. A, discrete form) + the BC/cons terms
+  adjoint  vanilla DPG by the adjoint recursion (App. A, adjoint form) + the BC/cons terms
+Time: median over --repeats, the methods interleaved so that machine noise hits them alike.
+Memory: on CUDA, peak allocated bytes during the update; on CPU, the bytes of tensors autograd saves for
+backward, summed up to the peak (the activation memory that grows with T), since CPU peak RSS is not
+attributable to one call.
+"""
+import argparse
+import statistics
+import time
+
+import torch
+
+from dit import DiTConfig, VelocityField
+from flowdpg import FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss
+from iql import IQLConfig, ValueHead
+
+PRESETS = {"cpu": dict(dim=256, depth=4, heads=8, horizon=16, action_dim=14, state_dim=64, batch=64),
+           "paper": dict(dim=1024, depth=14, heads=16, horizon=30, action_dim=14, state_dim=1024, batch=256)}
+
+
+class SavedBytes:
+    """Counts bytes autograd keeps for backward (a tensor saved twice is counted twice)."""
+
+    def __init__(self):
+        self.now = self.peak = 0
+
+    def pack(self, t):
+        self.now += t.numel() * t.element_size()
+        self.peak = max(self.peak, self.now)
+        return t
+
+    def __enter__(self):
+        self.now = self.peak = 0
+        self.ctx = torch.autograd.graph.saved_tensors_hooks(self.pack, lambda t: t)
+        self.ctx.__enter__()
+        return self
+
+    def __exit__(self, *a):
+        self.ctx.__exit__(*a)
+
+
+def one_update(method, v, opt, head, s, x1, T, cfg):
+    q_fn = lambda s, a: head.q_min(s, a)
+    opt.zero_grad(set_to_none=True)
+    if method in ("bc", "flowdpg"):
+        loss, _ = flowdpg_loss(v, q_fn if method == "flowdpg" else None, s, x1, 0.5, cfg)
+        loss.backward()
+    else:
+        loss, _ = flowdpg_loss(v, None, s, x1, 0.5, cfg)
+        x0 = torch.randn_like(x1)
+        if method == "bptt":
+            dpg, _, _ = dpg_bptt_loss(v, q_fn, s, x0, T)
+            (loss + 0.5 * dpg).backward()
+        else:
+            loss.backward()
+            grads, _, _ = dpg_adjoint_grad(v, q_fn, s, x0, T)
+            add_grads(list(v.parameters()), grads, 0.5)
+    opt.step()
+
+
+def measure(method, v, opt, head, s, x1, T, cfg, device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+        t0 = time.perf_counter()
+        one_update(method, v, opt, head, s, x1, T, cfg)
+        torch.cuda.synchronize()
+        return time.perf_counter() - t0, torch.cuda.max_memory_allocated() - base
+    with SavedBytes() as mem:
+        t0 = time.perf_counter()
+        one_update(method, v, opt, head, s, x1, T, cfg)
+        dt = time.perf_counter() - t0
+    return dt, mem.peak
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--steps", type=int, nargs="+", default=[4, 12, 32], help="ODE steps T")
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--methods", nargs="+", default=["bc", "flowdpg", "bptt", "adjoint"])
+    a = p.parse_args()
+    if a.repeats < 1 or min(a.steps) < 1:
+        p.error("--repeats and every --steps value must be positive")
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error("CUDA requested but not available")
+    dev, P = torch.device(a.device), PRESETS[a.preset]
+    torch.manual_seed(0)
+    v = VelocityField(DiTConfig(P["horizon"], P["action_dim"], P["state_dim"], P["dim"], P["depth"], P["heads"])).to(dev)
+    head = ValueHead(P["state_dim"], P["horizon"] * P["action_dim"], IQLConfig()).to(dev).requires_grad_(False)
+    opt = torch.optim.AdamW(v.parameters(), lr=1e-4)
+    s = torch.randn(P["batch"], P["state_dim"], device=dev)
+    x1 = torch.randn(P["batch"], P["horizon"], P["action_dim"], device=dev)
+    cfg = FlowDPGConfig()
+    n_par = sum(p.numel() for p in v.parameters())
+    print(f"device {dev}, torch threads {torch.get_num_threads()}, DiT {P['depth']}x{P['heads']}x{P['dim']} "
+          f"({n_par / 1e6:.1f} M params), batch {P['batch']}, H {P['horizon']}, A {P['action_dim']}, "
+          f"median of {a.repeats}")
+    mem_name = "peak CUDA MB" if dev.type == "cuda" else "saved-for-backward MB"
+    print(f"{'T':>3} {'method':>8} {'ms':>9} {'x BC':>6} {mem_name:>22} {'x BC':>6}")
+    for T in a.steps:
+        for m in a.methods:                                  # warm-up
+            measure(m, v, opt, head, s, x1, T, cfg, dev)
+        times, mems = {m: [] for m in a.methods}, {}
+        for _ in range(a.repeats):
+            for m in a.methods:
+                dt, mb = measure(m, v, opt, head, s, x1, T, cfg, dev)
+                times[m].append(dt)
+                mems[m] = mb
+        med = {m: statistics.median(ts) for m, ts in times.items()}
+        ref = "bc" if "bc" in med else a.methods[0]
+        for m in a.methods:
+            print(f"{T:>3} {m:>8} {1e3 * med[m]:>9.1f} {med[m] / med[ref]:>6.2f} {mems[m] / 2**20:>22.1f} "
+                  f"{mems[m] / max(mems[ref], 1):>6.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+"""Twin-critic IQL value estimation (Sec. 3.1): Q_phi1, Q_phi2, EMA targets Q_phibar_i, and V_psi.
+
+    Eq. (vloss)  L_V(psi)   = E_D[ rho_tau( min_i Q_phibar_i(s, a) - V_psi(s) ) ],  rho_tau(u) = |tau - 1[u < 0]| u^2
+    Eq. (qloss)  y_Q        = r_t + gamma^H (1 - done) V_psi(s_{t+H})      (chunk-level bootstrap, terminal masked)
+                 L_Q(phi_i) = E_D[ (Q_phi_i(s_t, a_t) - y_Q)^2 ]
+    EMA          phibar_i  <- (1 - rho) phibar_i + rho phi_i   with rate rho = 0.005.
+                 (Algorithm alg:main writes rho phibar + (1 - rho) phi; with the table's rho = 0.005 that would make
+                 the target a near-copy, so we read rho as the rate, as the table's "EMA rate" says.)
+
+Shapes: s (B, S); the critics take s and the flattened chunk (B, H * A); r, done (B,).
+Defaults follow the paper's table: tau 0.7, gamma 0.99, rho 0.005, MLPs of 3 hidden layers of width 512.
+"""
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+
+@dataclass
+class IQLConfig:
+    tau: float = 0.7        # expectile tau
+    gamma: float = 0.99     # discount per env step; a chunk bootstraps with gamma^H
+    rho: float = 0.005      # EMA rate of the target critics
+    hidden: int = 512       # MLP width
+    layers: int = 3         # MLP hidden layers
+
+
+def mlp(inp, hidden, layers, out=1):
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+class ValueHead(nn.Module):
+    """V_psi(s), twin Q_phi_i(s, a) and their EMA targets (targets are never optimised)."""
+
+    def __init__(self, state_dim, chunk_dim, cfg: IQLConfig):
+        super().__init__()
+        self.state_dim, self.chunk_dim = state_dim, chunk_dim
+        self.v = mlp(state_dim, cfg.hidden, cfg.layers)
+        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers)
+        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers)
+        self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        for p in [*self.q1_target.parameters(), *self.q2_target.parameters()]:
+            p.requires_grad_(False)
+
+    def _sa(self, s, a):
+        a = a.flatten(1)
+        if s.dim() != 2 or a.shape != (s.shape[0], self.chunk_dim) or s.shape[1] != self.state_dim:
+            raise ValueError(f"critic expects s (B, {self.state_dim}) and a chunk of {self.chunk_dim} numbers per "
+                             f"sample, got s {tuple(s.shape)} and a {tuple(a.shape)}")
+        return torch.cat([s, a], dim=-1)
+
+    def q_both(self, s, a, target=False):
+        """(Q_1, Q_2) at (s, a): each (B,).  a is (B, H, A) or (B, H * A)."""
+        sa = self._sa(s, a)
+        n1, n2 = (self.q1_target, self.q2_target) if target else (self.q1, self.q2)
+        return n1(sa).squeeze(-1), n2(sa).squeeze(-1)
+
+    def q_min(self, s, a, target=False):
+        """min_i Q_phi_i(s, a): (B,)."""
+        return torch.minimum(*self.q_both(s, a, target))
+
+    def value(self, s):
+        return self.v(s).squeeze(-1)
+
+
+def expectile_loss(diff, tau):
+    """rho_tau(u) = |tau - 1[u < 0]| u^2, averaged (Eq. vloss)."""
+    weight = torch.abs(tau - (diff < 0).to(diff.dtype))
+    return (weight * diff.pow(2)).mean()
+
+
+def value_loss(head: ValueHead, s, a, tau):
+    """Eq. (vloss): expectile regression of V_psi(s) on min_i Q_target_i(s, a) at dataset actions."""
+    with torch.no_grad():
+        q = head.q_min(s, a, target=True)
+    return expectile_loss(q - head.value(s), tau)
+
+
+def bootstrap_target(head: ValueHead, r, s_next, done, gamma, horizon):
+    """Eq. (qloss): y_Q = r + gamma^H (1 - done) V_psi(s_{t+H}), no gradient."""
+    with torch.no_grad():
+        return r + (gamma ** horizon) * (1.0 - done) * head.value(s_next)
+
+
+def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon):
+    """Eq. (qloss) summed over both critics."""
+    if r.shape != (s.shape[0],) or done.shape != r.shape or s_next.shape != s.shape:
+        raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; got r "
+                         f"{tuple(r.shape)}, done {tuple(done.shape)}, s_next {tuple(s_next.shape)}")
+    y = bootstrap_target(head, r, s_next, done, gamma, horizon)
+    q1, q2 = head.q_both(s, a)
+    return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+
+
+@torch.no_grad()
+def ema_update(target: nn.Module, source: nn.Module, rho):
+    """phibar <- (1 - rho) phibar + rho phi."""
+    for pt, ps in zip(target.parameters(), source.parameters()):
+        pt.mul_(1.0 - rho).add_(ps, alpha=rho)
+
+
+def update_targets(head: ValueHead, rho):
+    ema_update(head.q1_target, head.q1, rho)
+    ema_update(head.q2_target, head.q2, rho)

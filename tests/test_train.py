@@ -1,0 +1,101 @@
+"""train.py: a tiny real run (run folder contents), resume after a kill, bad input, bptt == adjoint update."""
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--env", "toy", "--n-off", "20", "--n-on", "10", "--n-sync", "5", "--n-warmup", "5", "--n-demos", "12",
+        "--eval-episodes", "3", "--sarm-steps", "20", "--log-every", "5", "--diag-every", "5", "--ckpt-every", "10",
+        "--rollout-every", "5", "--rollout-episodes", "2", "--batch-size", "16"]
+
+
+def read_metrics(run):
+    return [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl"))]
+
+
+def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    results = train.main(TINY + ["--run-dir", run])
+    assert list(results) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
+    for r in results.values():
+        assert set(r) == {"stage/key", "stage/gate", "stage/goal", "success", "return"}
+        assert 0.0 <= r["success"] <= r["stage/goal"] <= r["stage/key"] <= 1.0
+    for f in ("config.json", "metrics.jsonl", "results.md", "results.csv", "results.json", "curves.png",
+              "toy_rollouts.png", "ckpt_bc_offline.pt", "ckpt_flowdpg_offline.pt", "ckpt_flowdpg_online.pt",
+              "policy_flowdpg_online.pt"):
+        assert os.path.getsize(os.path.join(run, f)) > 0, f
+    rows = read_metrics(run)
+    fd = [r for r in rows if r["phase"] == "flowdpg_offline"]
+    for key in ("actor/loss", "actor/bc", "actor/distill", "actor/cons", "actor/lambda", "actor/proj_err",
+                "actor/q_disc", "critic/q_loss", "critic/v_loss", "diag/cos_flowdpg_bptt"):
+        assert any(key in r for r in fd), key
+    assert [r["actor/lambda"] for r in fd][:2] == [pytest.approx(0.5), pytest.approx(0.5)]  # warm-up 5 steps
+    assert all("critic/q_loss" not in r for r in rows if r["phase"] == "bc_offline")        # BC: no critic
+    assert "FlowDPG (+online)" in open(os.path.join(run, "results.md")).read()
+    assert len({r["phase"] for r in rows}) == 4                                              # sarm + 3 phases
+    with pytest.raises(ValueError, match="already holds a run"):
+        train.main(TINY + ["--run-dir", run])                                                # nothing overwritten
+
+
+def test_kill_and_resume_loses_nothing(tmp_path):
+    run = str(tmp_path / "run")
+    args = [sys.executable, "train.py"] + TINY + ["--n-off", "400", "--ckpt-every", "50", "--run-dir", run]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    ck = os.path.join(run, "ckpt_bc_offline.pt")
+    deadline = time.time() + 120
+    while not os.path.exists(ck) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = torch.load(ck, weights_only=False)["step"]
+    assert 0 < killed_at < 400
+    out = subprocess.run(args + ["--resume"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert f"[bc_offline] resumed at step {killed_at}/400" in out.stdout
+    steps = [r["step"] for r in read_metrics(run) if r["phase"] == "bc_offline"]
+    assert steps == sorted(set(steps)) and steps[-1] == 400 and 5 in steps                 # no gaps, no repeats
+    assert os.path.exists(os.path.join(run, "results.md"))
+
+
+@pytest.mark.parametrize("argv,msg", [(["--env", "nope"], "invalid choice: 'nope'"),
+                                      (["--method", "ddpg"], "invalid choice: 'ddpg'"),
+                                      (["--n-off", "-3"], "--n-off must be positive, got -3"),
+                                      (["--device", "cuda:7"], "CUDA is not available")])
+def test_bad_cli_input_gets_one_line_message(argv, msg):
+    if "cuda" in argv[-1] and torch.cuda.is_available():
+        pytest.skip("CUDA present")
+    out = subprocess.run([sys.executable, "train.py", *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert msg in out.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in out.stderr
+
+
+def test_bptt_and_adjoint_updates_agree():
+    cfg, _ = train.parse_args(["--env", "toy", "--n-warmup", "0"])
+    torch.manual_seed(0)
+    a1 = train.make_agent(cfg, 5, 2, "bptt")
+    with torch.no_grad():
+        for p in a1.actor.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    a0, a2 = copy.deepcopy(a1), copy.deepcopy(a1)
+    a2.method = "adjoint"
+    g = torch.Generator().manual_seed(0)
+    b = {"s": torch.randn(16, 5, generator=g), "a": torch.randn(16, 8, 2, generator=g),
+         "r": torch.randn(16, generator=g), "s_next": torch.randn(16, 5, generator=g), "done": torch.zeros(16)}
+    for ag in (a1, a2):
+        torch.manual_seed(1)                     # same x0 and t draws
+        m = train.update(ag, b, cfg, 1)
+        assert m["actor/lambda"] == 0.5
+    for p1, p2 in zip(a1.actor.parameters(), a2.actor.parameters()):
+        torch.testing.assert_close(p1, p2, rtol=1e-4, atol=1e-6)
+    assert max((p1 - p0).abs().max() for p1, p0 in zip(a1.actor.parameters(), a0.actor.parameters())) > 1e-5

@@ -1,0 +1,632 @@
+"""FlowDPG offline-to-online training, Algorithm 1 (alg:main), top to bottom.
+
+    python train.py --env toy                      # BC, FlowDPG (offline), FlowDPG (+online); prints the table
+    python train.py --env toy --seeds 0 1 2        # the same for 3 seeds, mean +- std (README numbers)
+    python train.py --env toy --method bptt        # one method: bc | flowdpg | bptt | adjoint
+    python train.py --env toy --resume             # continue an interrupted run in its run folder
+
+Pipeline (Sec. 3.3):
+  1. demonstrations D_off from the env's scripted demonstrator, chunked into (o_t, a_{t:t+H}, o_{t+H});
+  2. SARM pretrained on an annotated subset (labels from the env's privileged stage detector), frozen, and
+     used to label every chunk's reward with Eq. (chunkreward), offline data and online rollouts alike;
+  3. offline phase: actor v_theta, twin critics and V trained together for N_off steps (``update``);
+  4. online phase: rollouts of the deployed policy are appended to D_on, mini-batches are drawn 1:1 from
+     D_off and D_on, and the deployed policy is synced every N_sync steps.  (On the toy the rollouts are
+     collected in the learner's process between updates, from the deployed, possibly stale, policy.)
+  5. evaluation on fresh seeds: per-stage success, overall success, mean return.
+
+Methods: bc = lambda 0, no critic in the actor loss; flowdpg = Eqs. (project)-(cons); bptt / adjoint =
+vanilla DPG through the ODE (App. A), blended like FlowDPG: (1 - lam) L_BC + mu L_cons + lam L_DPG / mean|Q|
+(the TD3+BC normalisation, since raw -Q has no natural scale next to L_BC).
+
+A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, resumable), results.{md,csv,json}
+and plots (curves.png; for the toy also toy_rollouts.png).
+"""
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import toy_env
+from dit import DiTConfig, VelocityField, sample_actions
+from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
+                     update_direction_cosine)
+from iql import IQLConfig, ValueHead, critic_loss, update_targets, value_loss
+from sarm import RewardConfig, SARMConfig, chunk_reward, train_sarm
+
+METHODS = ("bc", "flowdpg", "bptt", "adjoint")
+
+
+# ============================================================================ config
+@dataclass
+class Config:
+    """Defaults are the paper's Table hyperparams where they apply; PRESETS["toy"] is the CPU preset."""
+    env: str = "toy"              # toy (airpods: separate issue)
+    method: str = "all"           # bc | flowdpg | bptt | adjoint | all (= bc, flowdpg offline, flowdpg +online)
+    seed: int = 0
+    device: str = "cpu"           # cpu | cuda
+    threads: int = 0              # torch CPU threads (0: torch's default)
+    run_dir: str = ""             # default runs/<env>-<method>-s<seed>
+    # flow policy (dit.py)
+    horizon: int = 30             # H
+    ode_steps: int = 12           # T, Euler steps at inference
+    dit_dim: int = 1024
+    dit_depth: int = 14
+    dit_heads: int = 16
+    # FlowDPG (flowdpg.py)
+    alpha: float = 0.5
+    eps: float = 1e-6
+    lambda_max: float = 0.5
+    n_warmup: int = 2000
+    mu_cons: float = 1.0
+    use_cons: bool = True
+    adaptive: bool = True
+    # IQL (iql.py)
+    tau: float = 0.7
+    gamma: float = 0.99
+    rho: float = 0.005
+    critic_hidden: int = 512
+    critic_layers: int = 3
+    # reward (sarm.py); oracle_reward uses the env's own reward instead of SARM
+    beta_stage: float = 1.0
+    r_success: float = 5.0
+    r_fail: float = -1.0
+    oracle_reward: bool = False
+    sarm_steps: int = 1500
+    # optimisation
+    lr_actor: float = 1e-4
+    lr_critic: float = 1e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    batch_size: int = 256
+    # pipeline
+    n_off: int = 10_000           # N_off
+    n_on: int = 6_000             # N_on
+    n_sync: int = 2_000           # N_sync
+    rollout_every: int = 100      # online: learner steps between rollout batches
+    rollout_episodes: int = 8     # online: episodes per rollout batch
+    n_demos: int = 200
+    eval_episodes: int = 50
+    # logging
+    log_every: int = 50
+    diag_every: int = 100         # cosine(FlowDPG direction, BPTT-DPG gradient), toy only
+    ckpt_every: int = 500
+    resume: bool = False
+
+
+PRESETS = {
+    "paper": {},
+    # CPU preset for the 2D toy: a tiny DiT, short chunks, fewer steps, one CPU thread (the models are too
+    # small to gain from more, and extra threads stall badly on a shared 2-core machine); everything else as in
+    # the paper except the learning rates, warm-up and batch, scaled to the shorter run, and alpha (see README).
+    "toy": dict(threads=1, horizon=8, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256, batch_size=128, alpha=0.25,
+                lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500, n_on=1000, n_sync=500,
+                rollout_every=50, rollout_episodes=8, sarm_steps=1500),
+}
+
+
+# ============================================================================ environments
+# The trainer only sees this dict: make() -> env with reset/step, demos(n, seed) -> episodes,
+# stage_names, preset.  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
+# success (bool).  --env airpods adds an entry here.
+ENVS = {
+    "toy": dict(make=toy_env.ToyEnv, demos=lambda n, seed: toy_env.generate_demos(n, seed),
+                stage_names=toy_env.STAGE_NAMES, preset="toy"),
+}
+
+
+# ============================================================================ data
+@dataclass
+class Normalizer:
+    """Observation mean/std and per-dimension action range from the offline data (saved with checkpoints)."""
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    act_low: np.ndarray
+    act_high: np.ndarray
+
+    @staticmethod
+    def fit(episodes):
+        obs = np.concatenate([e["obs"] for e in episodes])
+        act = np.concatenate([e["actions"] for e in episodes])
+        return Normalizer(obs.mean(0), obs.std(0) + 1e-6, act.min(0), act.max(0))
+
+    def obs(self, o):
+        return (o - self.obs_mean) / self.obs_std
+
+    def act(self, a):                       # raw -> [-1, 1]
+        return 2 * (a - self.act_low) / np.maximum(self.act_high - self.act_low, 1e-6) - 1
+
+    def unact(self, a):                     # [-1, 1] -> raw
+        return (a + 1) / 2 * np.maximum(self.act_high - self.act_low, 1e-6) + self.act_low
+
+
+def chunk_episodes(episodes, H):
+    """Every step t of every episode -> one chunk transition (o_t, a_{t:t+H}, o_{t+H}).  Actions past the
+    episode end repeat its last action; o_{t+H} is clipped to the last observation; done marks a chunk in
+    which the episode ended (success, or the time limit: time is part of the observation)."""
+    out = {k: [] for k in ("obs", "actions", "next_obs", "done", "success", "failed", "z", "z_next", "phi",
+                           "phi_next")}
+    for e in episodes:
+        L = len(e["actions"])
+        for t in range(L):
+            idx = np.minimum(np.arange(t, t + H), L - 1)
+            tn, done = min(t + H, L), t + H >= L
+            out["obs"].append(e["obs"][t]); out["actions"].append(e["actions"][idx]); out["next_obs"].append(e["obs"][tn])
+            out["done"].append(done); out["success"].append(done and e["success"]); out["failed"].append(done and not e["success"])
+            out["z"].append(e["stage"][t]); out["z_next"].append(e["stage"][tn])
+            out["phi"].append(e["progress"][t]); out["phi_next"].append(e["progress"][tn])
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def label_rewards(chunks, sarm, rcfg, oracle=False):
+    """Eq. (chunkreward) with SARM's z, phi (or the privileged ones if oracle)."""
+    if oracle:
+        z, zn, phi, phin = chunks["z"], chunks["z_next"], chunks["phi"], chunks["phi_next"]
+    else:
+        z, phi = (x.numpy() for x in sarm.predict(torch.as_tensor(chunks["obs"], dtype=torch.float32)))
+        zn, phin = (x.numpy() for x in sarm.predict(torch.as_tensor(chunks["next_obs"], dtype=torch.float32)))
+    r, _ = chunk_reward(phi, phin, z, zn, chunks["success"], chunks["failed"], rcfg)
+    return r
+
+
+def to_tensors(chunks, r, norm, device):
+    f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
+    return {"s": f(norm.obs(chunks["obs"])), "a": f(norm.act(chunks["actions"])), "r": f(r),
+            "s_next": f(norm.obs(chunks["next_obs"])), "done": f(chunks["done"])}
+
+
+def cat_buffers(a, b):
+    return b if a is None else {k: torch.cat([a[k], b[k]]) for k in a}
+
+
+def sample(buf, n, gen):
+    idx = torch.randint(len(buf["s"]), (n,), generator=gen).to(buf["s"].device)
+    return {k: v[idx] for k, v in buf.items()}
+
+
+# ============================================================================ models and the update
+@dataclass
+class Agent:
+    actor: VelocityField
+    head: ValueHead
+    opt_actor: torch.optim.Optimizer
+    opt_critic: torch.optim.Optimizer
+    method: str
+    step: int = 0
+
+
+def make_agent(cfg, obs_dim, act_dim, method):
+    dcfg = DiTConfig(horizon=cfg.horizon, action_dim=act_dim, state_dim=obs_dim, dim=cfg.dit_dim,
+                     depth=cfg.dit_depth, heads=cfg.dit_heads)
+    actor = VelocityField(dcfg).to(cfg.device)
+    head = ValueHead(obs_dim, cfg.horizon * act_dim, IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden,
+                                                               cfg.critic_layers)).to(cfg.device)
+    opt_a = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay)
+    critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
+    opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay)
+    return Agent(actor, head, opt_a, opt_c, method)
+
+
+def flowdpg_cfg(cfg):
+    return FlowDPGConfig(cfg.alpha, cfg.eps, cfg.lambda_max, cfg.n_warmup, cfg.mu_cons, cfg.use_cons, cfg.adaptive)
+
+
+def update(ag: Agent, b, cfg, k):
+    """One learner step k (Algorithm alg:main, lines 5-14): actor, then critics and V, then EMA targets."""
+    fcfg = flowdpg_cfg(cfg)
+    lam = 0.0 if ag.method == "bc" else lambda_schedule(k, cfg.lambda_max, cfg.n_warmup)
+    q_fn = lambda s, a: ag.head.q_min(s, a)
+    # ---- actor: Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)
+    ag.opt_actor.zero_grad(set_to_none=True)
+    if ag.method in ("bc", "flowdpg"):
+        loss, m = flowdpg_loss(ag.actor, q_fn, b["s"], b["a"], lam, fcfg)
+        loss.backward()
+    else:                                   # vanilla DPG through the ODE (App. A), blended with L_BC
+        loss, m = flowdpg_loss(ag.actor, None, b["s"], b["a"], lam, fcfg)   # (1 - lam) L_BC + mu L_cons
+        x0 = torch.randn_like(b["a"])
+        if ag.method == "bptt":
+            dpg, _, q = dpg_bptt_loss(ag.actor, q_fn, b["s"], x0, cfg.ode_steps)
+            scale = lam / (q.abs().mean().item() + 1e-6)
+            (loss + scale * dpg).backward()
+        else:
+            loss.backward()
+            grads, _, q = dpg_adjoint_grad(ag.actor, q_fn, b["s"], x0, cfg.ode_steps)
+            add_grads(list(ag.actor.parameters()), grads, lam / (q.abs().mean().item() + 1e-6))
+        m["actor/q_policy"] = q.mean().item()
+    m["actor/grad_norm"] = torch.nn.utils.clip_grad_norm_(ag.actor.parameters(), cfg.grad_clip).item()
+    ag.opt_actor.step()
+    # ---- critics: Eqs. (vloss), (qloss); BC has no critic
+    if ag.method != "bc":
+        lv = value_loss(ag.head, b["s"], b["a"], cfg.tau)
+        lq = critic_loss(ag.head, b["s"], b["a"], b["r"], b["s_next"], b["done"], cfg.gamma, cfg.horizon)
+        ag.opt_critic.zero_grad(set_to_none=True)
+        (lv + lq).backward()
+        torch.nn.utils.clip_grad_norm_(ag.opt_critic.param_groups[0]["params"], cfg.grad_clip)
+        ag.opt_critic.step()
+        update_targets(ag.head, cfg.rho)
+        with torch.no_grad():
+            m.update({"critic/v_loss": lv.item(), "critic/q_loss": lq.item(),
+                      "critic/v_mean": ag.head.value(b["s"]).mean().item(),
+                      "critic/q_min_mean": ag.head.q_min(b["s"], b["a"]).mean().item()})
+    for key, val in m.items():
+        if not np.isfinite(val):
+            raise FloatingPointError(f"{key} became {val} at {ag.method} step {k}; stopping (last checkpoint kept)")
+    return m
+
+
+# ============================================================================ rollouts and evaluation
+def make_policy(actor, norm, cfg, gen):
+    """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve (no critic at inference)."""
+    def act(obs):
+        s = torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=cfg.device)
+        x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
+        return norm.unact(sample_actions(actor, s, cfg.ode_steps, x0=x0).cpu().numpy())
+    return act
+
+
+def rollout(spec, policy, seeds):
+    """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop)."""
+    envs = [spec["make"]() for _ in seeds]
+    eps = []
+    for env, sd in zip(envs, seeds):
+        o, info = env.reset(seed=int(sd))
+        eps.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [info["progress"]],
+                    "success": False, "return": 0.0, "flags": info["stage_flags"]})
+    active = list(range(len(envs)))
+    while active:
+        chunks = policy(np.stack([eps[i]["obs"][-1] for i in active]))
+        still = []
+        for j, i in enumerate(active):
+            for a in chunks[j]:
+                o, r, term, trunc, info = envs[i].step(a)
+                e = eps[i]
+                e["obs"].append(o); e["actions"].append(a); e["stage"].append(info["stage"])
+                e["progress"].append(info["progress"]); e["return"] += r; e["flags"] = info["stage_flags"]
+                if term or trunc:
+                    e["success"] = info["success"]
+                    break
+            else:
+                still.append(i)
+        active = still
+    for e in eps:
+        for k in ("obs", "actions", "stage", "progress"):
+            e[k] = np.asarray(e[k], np.float32 if k in ("obs", "actions", "progress") else np.int64)
+    return eps
+
+
+def evaluate(spec, policy, n, seed):
+    eps = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)])
+    flags = np.array([e["flags"] for e in eps], float)
+    res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
+    res.update({"success": float(np.mean([e["success"] for e in eps])),
+                "return": float(np.mean([e["return"] for e in eps]))})
+    return res, eps
+
+
+# ============================================================================ checkpoints and logging
+def save_ckpt(path, ag, phase, k, extra):
+    state = {"phase": phase, "step": k, "actor": ag.actor.state_dict(), "head": ag.head.state_dict(),
+             "opt_actor": ag.opt_actor.state_dict(), "opt_critic": ag.opt_critic.state_dict(),
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+             **extra}
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)                   # atomic: a kill mid-save keeps the previous checkpoint
+
+
+def load_ckpt(path, ag):
+    try:
+        st = torch.load(path, map_location=ag.actor.pos_embed.device, weights_only=False)
+    except Exception as e:
+        raise ValueError(f"checkpoint {path} is unreadable ({type(e).__name__}); delete it to restart that phase")
+    ag.actor.load_state_dict(st["actor"]); ag.head.load_state_dict(st["head"])
+    ag.opt_actor.load_state_dict(st["opt_actor"]); ag.opt_critic.load_state_dict(st["opt_critic"])
+    torch.set_rng_state(st["rng"]["torch"]); np.random.set_state(st["rng"]["numpy"]); random.setstate(st["rng"]["python"])
+    return st
+
+
+class Logger:
+    def __init__(self, path):
+        self.path = path
+
+    def log(self, phase, k, m):
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"phase": phase, "step": k, **m}) + "\n")
+
+    def truncate(self, phase, k):
+        """On resume, drop lines of this phase logged after its checkpoint (they will be logged again)."""
+        if not os.path.exists(self.path):
+            return
+        keep = [l for l in open(self.path) if l.strip() and not (json.loads(l)["phase"] == phase and json.loads(l)["step"] > k)]
+        open(self.path, "w").writelines(keep)
+
+
+# ============================================================================ one training phase
+def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
+    """Offline phase (online=False: batches from D_off) or online phase (1:1 from D_off and D_on, rollouts
+    of the deployed policy every rollout_every steps, sync every N_sync)."""
+    online = deployed is not None
+    path = os.path.join(run, f"ckpt_{phase}.pt")
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + len(phase))
+    on_buf, k0, n_eps = None, 0, 0
+    if cfg.resume and os.path.exists(path):
+        st = load_ckpt(path, ag)
+        k0, on_buf, n_eps = st["step"], st.get("on_buf"), st.get("n_eps", 0)
+        gen.set_state(st["gen"])
+        if online:
+            deployed.load_state_dict(st["deployed"])
+        logger.truncate(phase, k0)
+        print(f"[{phase}] resumed at step {k0}/{n_steps}")
+        if st.get("done"):
+            return ag, on_buf
+    pol_gen = torch.Generator().manual_seed(cfg.seed * 31 + 1)
+    t0, diag_cos = time.time(), []
+    for k in range(k0 + 1, n_steps + 1):
+        if online and (on_buf is None or (k - 1) % cfg.rollout_every == 0):       # D_on <- rollouts
+            seeds = [5_000_000 + 10_000 * cfg.seed + n_eps + i for i in range(cfg.rollout_episodes)]
+            eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen), seeds)
+            n_eps += len(eps)
+            ch = chunk_episodes(eps, cfg.horizon)
+            on_buf = cat_buffers(on_buf, to_tensors(ch, label_rewards(ch, sarm, sarm_rcfg(cfg), cfg.oracle_reward),
+                                                    norm, cfg.device))
+        if online:                                                                  # 1:1 mini-batch
+            b = cat_buffers(sample(off_buf, cfg.batch_size // 2, gen), sample(on_buf, cfg.batch_size - cfg.batch_size // 2, gen))
+        else:
+            b = sample(off_buf, cfg.batch_size, gen)
+        ag.actor.train()
+        m = update(ag, b, cfg, k + (cfg.n_off if online else 0))
+        if online and k % cfg.n_sync == 0:                                          # sync pi_theta to deployment
+            deployed.load_state_dict(ag.actor.state_dict())
+        if cfg.env == "toy" and ag.method != "bc" and k % cfg.diag_every == 0:
+            n = min(64, cfg.batch_size)
+            c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
+                                        cfg.ode_steps, flowdpg_cfg(cfg))
+            m["diag/cos_flowdpg_bptt"] = c
+            diag_cos.append(c)
+        if k % cfg.log_every == 0 or k == n_steps:
+            m["time/elapsed_s"] = time.time() - t0
+            logger.log(phase, k, m)
+            cs = f" cos(FlowDPG,BPTT) {np.mean(diag_cos[-5:]):+.2f}" if diag_cos else ""
+            qs = f" q_loss {m['critic/q_loss']:.3f}" if "critic/q_loss" in m else ""
+            print(f"\r[{phase}] step {k}/{n_steps} actor {m['actor/loss']:.3f}{qs} lam {m['actor/lambda']:.2f}"
+                  f" proj {m['actor/proj_err']:.3f}{cs}" + (f" D_on {len(on_buf['s'])}" if online else ""),
+                  end="\n" if k == n_steps else "", flush=True)
+        if k % cfg.ckpt_every == 0 or k == n_steps:
+            extra = {"gen": gen.get_state(), "on_buf": on_buf, "n_eps": n_eps, "done": k == n_steps}
+            if online:
+                extra["deployed"] = deployed.state_dict()
+            save_ckpt(path, ag, phase, k, extra)
+    return ag, on_buf
+
+
+def sarm_rcfg(cfg):
+    return RewardConfig(cfg.beta_stage, cfg.r_success, cfg.r_fail)
+
+
+# ============================================================================ plots
+def plot_curves(metrics_path, out):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = [json.loads(l) for l in open(metrics_path) if l.strip()]
+    keys = ["actor/loss", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err", "actor/q_disc",
+            "diag/cos_flowdpg_bptt", "critic/v_mean"]
+    fig, axes = plt.subplots(2, 4, figsize=(16, 6.5))
+    for ax, key in zip(axes.flat, keys):
+        for phase in dict.fromkeys(r["phase"] for r in rows):
+            pts = [(r["step"], r[key]) for r in rows if r["phase"] == phase and key in r]
+            if phase.endswith("online"):
+                pts = [(s + next((r["step"] for r in rows[::-1] if r["phase"] == phase.replace("online", "offline")), 0), y)
+                       for s, y in pts]
+            if pts:
+                ax.plot(*zip(*pts), label=phase, lw=1)
+        ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||", "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
+                      "diag/cos_flowdpg_bptt": "cos(FlowDPG update, BPTT-DPG grad)"}.get(key, key), fontsize=9)
+        ax.set_xlabel("learner step", fontsize=8)
+        if key in ("actor/proj_err", "critic/q_loss", "critic/v_loss"):
+            ax.set_yscale("log")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_toy_rollouts(results, head, norm, out):
+    """Rollout paths of each method over the learned value landscape V_psi (key held, time 0.3)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    xs = np.linspace(-0.97, 0.97, 80)
+    X, Y = np.meshgrid(xs, xs)
+    obs = np.stack([X.ravel(), Y.ravel(), X.ravel(), Y.ravel(), np.full(X.size, 0.3)], -1).astype(np.float32)
+    with torch.no_grad():
+        V = head.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=head.v[0].weight.device))
+    V = V.cpu().numpy().reshape(X.shape)
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 5))
+    for ax, (name, eps) in zip(np.atleast_1d(axes), results.items()):
+        im = ax.contourf(X, Y, V, levels=30, cmap="viridis")
+        bx, by = toy_env.BLOCK_HALF
+        ax.add_patch(plt.Rectangle((-bx, -by), 2 * bx, 2 * by, color="k"))
+        ax.add_patch(plt.Circle(toy_env.GOAL, toy_env.GOAL_RADIUS, fill=False, color="w", lw=2))
+        for e in eps[:30]:
+            p = e["obs"][:, :2]
+            ax.plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red", lw=0.8, alpha=0.8)
+            ax.plot(*e["obs"][0, 2:4], "y*", ms=6)
+        ax.set_title(f"{name}: success {np.mean([e['success'] for e in eps]):.0%}")
+        ax.set_xlim(-1, 1); ax.set_ylim(-1, 1); ax.set_aspect("equal")
+    fig.colorbar(im, ax=axes, shrink=0.8, label="V_psi(s) with key held (FlowDPG critic)")
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+# ============================================================================ the whole run
+def run_one(cfg):
+    """Data -> SARM -> methods (offline, online) -> evaluation table.  Returns {row name: eval results}."""
+    spec = ENVS[cfg.env]
+    run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
+    os.makedirs(run, exist_ok=True)
+    cfg_path = os.path.join(run, "config.json")
+    if cfg.resume and os.path.exists(cfg_path):
+        saved = json.load(open(cfg_path))
+        diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()
+                if k not in ("resume", "run_dir", "device") and saved.get(k) != v}
+        if diff:
+            raise ValueError(f"--resume with a config that differs from {cfg_path}: {diff}")
+    elif os.path.exists(os.path.join(run, "metrics.jsonl")) and not cfg.resume:
+        raise ValueError(f"run folder {run} already holds a run; pass --resume to continue it or --run-dir to start anew")
+    json.dump(dataclasses.asdict(cfg), open(cfg_path, "w"), indent=2)
+    logger = Logger(os.path.join(run, "metrics.jsonl"))
+    random.seed(cfg.seed); np.random.seed(cfg.seed); torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t_start = time.time()
+
+    # 1. demonstrations D_off
+    demos = spec["demos"](cfg.n_demos, cfg.seed)
+    print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "
+          f"demo success {np.mean([e['success'] for e in demos]):.0%}")
+    norm = Normalizer.fit(demos)
+    chunks = chunk_episodes(demos, cfg.horizon)
+    obs_dim, act_dim = demos[0]["obs"].shape[1], demos[0]["actions"].shape[1]
+
+    # 2. SARM on the annotated subset, frozen; rewards for every chunk, Eq. (chunkreward)
+    n_ann = max(1, int(SARMConfig.annotated_fraction * len(demos)))
+    ann = demos[:n_ann]
+    sarm, sm = train_sarm(np.concatenate([e["obs"] for e in ann]), np.concatenate([e["stage"] for e in ann]),
+                          np.concatenate([e["progress"] for e in ann]), len(spec["stage_names"]),
+                          SARMConfig(steps=cfg.sarm_steps), seed=cfg.seed)
+    sarm.to("cpu")
+    logger.log("sarm", 0, sm)
+    off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
+
+    # 3.-4. methods
+    plan = [("bc", "bc", False), ("flowdpg", "flowdpg", False), ("flowdpg", "flowdpg", True)] \
+        if cfg.method == "all" else [(cfg.method, cfg.method, False)] + ([(cfg.method, cfg.method, True)] if cfg.method != "bc" else [])
+    names = {"bc": "BC", "flowdpg": "FlowDPG", "bptt": "BPTT-DPG", "adjoint": "Adjoint-DPG"}
+    results, rollouts, agents = {}, {}, {}
+    for method, _, online in plan:
+        phase = f"{method}_{'online' if online else 'offline'}"
+        if online:
+            ag = agents[method]                         # continue from the offline agent
+            deployed = copy.deepcopy(ag.actor).eval()
+            ag, _ = train_phase(ag, phase, cfg, cfg.n_on, off_buf, run, logger, spec, norm, sarm, deployed)
+            row = f"{names[method]} (+online)"
+        else:
+            torch.manual_seed(cfg.seed)                 # every method starts from the same initial weights
+            ag = make_agent(cfg, obs_dim, act_dim, method)
+            ag, _ = train_phase(ag, phase, cfg, cfg.n_off, off_buf, run, logger)
+            agents[method] = copy.deepcopy(ag)
+            row = names[method] if method == "bc" else f"{names[method]} (offline)"
+        # 5. evaluation
+        ag.actor.eval()
+        res, eps = evaluate(spec, make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)),
+                            cfg.eval_episodes, cfg.seed)
+        results[row], rollouts[row] = res, eps
+        print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}")
+        torch.save({"actor": ag.actor.state_dict(), "head": ag.head.state_dict(), "normalizer": dataclasses.asdict(norm),
+                    "config": dataclasses.asdict(cfg), "eval": res}, os.path.join(run, f"policy_{phase}.pt"))
+
+    write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
+    plot_curves(os.path.join(run, "metrics.jsonl"), os.path.join(run, "curves.png"))
+    if cfg.env == "toy":
+        critic = agents.get("flowdpg", next(iter(agents.values()))).head
+        plot_toy_rollouts(rollouts, critic, norm, os.path.join(run, "toy_rollouts.png"))
+    print(f"[done] {time.time() - t_start:.0f} s; run folder {run}")
+    return results
+
+
+def write_table(results, spec, run, caption):
+    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
+    head = ["method"] + [c.replace("stage/", "") for c in cols]
+    fmt = lambda c, v: f"{v:.2f}" if c == "return" else f"{100 * v:.0f}%"
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join([name] + [fmt(c, r[c]) for c in cols]) + " |" for name, r in results.items()]
+    text = "\n".join(lines)
+    print(f"\n{caption}\n{text}\n")
+    if run:
+        open(os.path.join(run, "results.md"), "w").write(f"{caption}\n\n{text}\n")
+        with open(os.path.join(run, "results.csv"), "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(head)
+            w.writerows([[name] + [r[c] for c in cols] for name, r in results.items()])
+        json.dump(results, open(os.path.join(run, "results.json"), "w"), indent=2)
+
+
+def summarize_seeds(all_results, spec, out_dir):
+    """Mean +- std over seeds, one row per method (the README table)."""
+    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
+    head = ["method"] + [c.replace("stage/", "") for c in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in all_results[0]:
+        cells = [name]
+        for c in cols:
+            x = np.array([r[name][c] for r in all_results]) * (1 if c == "return" else 100)
+            cells.append(f"{x.mean():.2f} ± {x.std():.2f}" if c == "return" else f"{x.mean():.0f} ± {x.std():.0f}%")
+        lines.append("| " + " | ".join(cells) + " |")
+    text = "\n".join(lines)
+    print(f"\nmean ± std over {len(all_results)} seeds (std: population, across seeds)\n{text}")
+    os.makedirs(out_dir, exist_ok=True)
+    open(os.path.join(out_dir, "summary.md"), "w").write(text + "\n")
+
+
+# ============================================================================ command line
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description="FlowDPG training (Algorithm alg:main)")
+    p.add_argument("--env", choices=sorted(ENVS), default="toy")
+    p.add_argument("--method", choices=(*METHODS, "all"), default="all")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="default: the env's preset")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="run several seeds and print mean ± std")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--run-dir", default="")
+    p.add_argument("--resume", action="store_true")
+    for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
+                 "horizon", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes", "sarm_steps"):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+    for name in ("alpha", "lambda_max", "mu_cons", "lr_actor", "lr_critic"):
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
+    p.add_argument("--no-cons", action="store_true", help="ablation: drop Eq. (cons)")
+    p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
+    p.add_argument("--oracle-reward", action="store_true", help="use the env's privileged stage/progress, not SARM")
+    a = p.parse_args(argv)
+    cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, resume=a.resume,
+                 use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward)
+    cfg = dataclasses.replace(cfg, **PRESETS[a.preset or ENVS[a.env]["preset"]])
+    overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
+                 and k not in ("env", "method", "seed", "device", "run_dir", "resume", "oracle_reward")}
+    for k, v in overrides.items():
+        if type(v) is int and v < (1 if k not in ("n_on", "n_warmup") else 0):
+            p.error(f"--{k.replace('_', '-')} must be {'>= 0' if k in ('n_on', 'n_warmup') else 'positive'}, got {v}")
+    cfg = dataclasses.replace(cfg, **overrides)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error(f"--device {cfg.device} requested but CUDA is not available here")
+    if cfg.horizon <= 0 or cfg.batch_size < 2 or cfg.dit_dim % cfg.dit_heads:
+        p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
+    return cfg, a.seeds
+
+
+def main(argv=None):
+    cfg, seeds = parse_args(argv)
+    if seeds:
+        base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
+        all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]
+        summarize_seeds(all_res, ENVS[cfg.env], base)
+        return all_res
+    return run_one(cfg)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FloatingPointError, FileNotFoundError) as e:
+        sys.exit(f"error: {e}")
+    except KeyboardInterrupt:
+        sys.exit("interrupted: the last checkpoint is kept; rerun with --resume to continue")
