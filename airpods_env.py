@@ -88,7 +88,7 @@ Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy o
   Pixels are not stored: simulation is deterministic, so replaying an episode's actions from its seed
   (`replay_episode`) reproduces it and can be rendered.
 
-CLI:  python airpods_env.py generate --episodes 80 --out data/airpods_demos.npz
+CLI:  python airpods_env.py generate --episodes 100 --out data/airpods_demos.npz
       python airpods_env.py demo-table --seeds 50
       python airpods_env.py media --out demo.gif
 """
@@ -152,8 +152,8 @@ PLACE_POS = (0.40, 0.22)
 PLACE_TOL = 0.03
 
 OBJECTS = ("case", "pod_R", "pod_L", "lid")
-GRASP_RADIUS = {"case": 0.012, "pod_R": 0.008, "pod_L": 0.008, "lid": 0.010}
-GRASP_YAW_TOL = np.deg2rad(20.0)
+GRASP_RADIUS = {"case": 0.015, "pod_R": 0.012, "pod_L": 0.012, "lid": 0.012}
+GRASP_YAW_TOL = np.deg2rad(25.0)
 HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2, None: 0.0}
 FINGER_OPEN = 0.04
 UNSTABLE_QVEL = 100.0
@@ -893,7 +893,7 @@ class DemoNoise:
     action_std: float = 0.03
     """additive N(0, std) on the moving arm's normalised motion dims (x, y, z, yaw), every step"""
     grasp_xy_std: float = 0.002
-    """m, per-attempt error of the perceived grasp point (grasp radius is 8-12 mm)"""
+    """m, per-attempt error of the perceived grasp point (GRASP_RADIUS is 12-15 mm)"""
     insert_xy_std: float = 0.0015
     """m, per-attempt error of the perceived slot position (clearance is 1.5 mm per side)"""
     insert_yaw_std: float = 0.05
@@ -969,7 +969,7 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
                 yield from move(arm, lambda: (np.r_[p0[:2], above()[2]], env._yaw_cmd[arm]), tol=0.01)
             yield from move(arm, lambda: (above(), yaw_fn()), tol=0.006, max_steps=80)
             yield from move(arm, lambda: (env.site_pos(site) + err, yaw_fn()), speed=0.4, tol=0.002, max_steps=40)
-            yield from set_grip(arm, 1.0, 2)
+            yield from set_grip(arm, 1.0, 4)  # dwell closed before lifting
             if env.held(arm) == obj:
                 if lift_to is not None:
                     pl = cur(arm)[0]
@@ -1133,7 +1133,7 @@ def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int) -> dict:
             "seed0": seed0, "mujoco_version": mujoco.__version__}
 
 
-def generate_dataset(out: str, episodes: int = 80, seed0: int = 0, noise: DemoNoise | None = None,
+def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoNoise | None = None,
                      verbose: bool = True) -> dict:
     """Roll out `episodes` scripted demonstrations (seeds seed0 .. seed0+episodes-1) and write `out` (.npz)
     plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success)."""
@@ -1262,26 +1262,29 @@ def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, v
     env = AirPodsEnv()
     out = {}
     for name, noise in noises.items():
-        reached, steps, t0 = [], [], time.time()
+        reached, steps, att, t0 = [], [], [], time.time()
         for s in range(seeds):
             r = run_demo(env, seed0 + s, noise, record=False)
             reached.append(r["stage_reached"])
             steps.append(r["steps"])
+            att.append(sum(r["attempts"].get(f"insert_{k}", 0) for k in "RL"))
             if verbose and (s + 1) % 10 == 0:
                 print(f"[demo-table] noise={name}: {s + 1}/{seeds} seeds, {time.time() - t0:.0f}s", file=sys.stderr,
                       flush=True)
         reached = np.asarray(reached)
         out[name] = {"per_stage": reached.mean(0), "overall": float(reached[:, 7].mean()),
-                     "avg": float(reached.mean()), "mean_steps": float(np.mean(steps)), "n": seeds}
+                     "avg": float(reached.mean()), "mean_steps": float(np.mean(steps)), "n": seeds,
+                     "insert_attempts_per_pod": float(np.mean(att)) / 2}
     return out
 
 
 def format_demo_table(tab: dict) -> str:
-    hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps"]
+    hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps", "insert tries/pod"]
     lines = ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     for name, r in tab.items():
         cells = [f"{name} (n={r['n']})"] + [f"{100 * v:.0f}%" for v in r["per_stage"]]
-        cells += [f"{100 * r['overall']:.0f}%", f"{100 * r['avg']:.1f}%", f"{r['mean_steps']:.0f}"]
+        cells += [f"{100 * r['overall']:.0f}%", f"{100 * r['avg']:.1f}%", f"{r['mean_steps']:.0f}",
+                  f"{r['insert_attempts_per_pod']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -1324,6 +1327,62 @@ def make_media(out: str, seed: int = 0, noise: DemoNoise | None = None, every: i
             "gif": out if out.lower().endswith(".gif") else None, "sheet": sheet_path}
 
 
+def bc_check(data_path: str, eval_seeds: int = 20, seed0: int = 5000, train_steps: int = 15000,
+             horizon: int = 8, execute: int = 4, verbose: bool = True) -> dict:
+    """Headroom check: a plain MLP behaviour-cloning policy (obs -> chunk of `horizon` actions, MSE, 2 x 512
+    hidden, receding horizon: execute the first `execute` actions, then re-plan), trained on a dataset and
+    evaluated on unseen seeds; per-stage 'reached' rates. A weak stand-in for the flow policy of dit.py.
+    Needs torch (imported lazily)."""
+    import torch
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    d = load_dataset(data_path)
+    N = len(d["obs"])
+    last = (np.cumsum(d["episode_lengths"]) - 1)[d["episode_ids"]]
+    idx = np.minimum(np.arange(N)[:, None] + np.arange(horizon)[None], last[:, None])  # pad with the last action
+    X = torch.tensor(d["obs"])
+    Y = torch.tensor(d["actions"][idx].reshape(N, -1))
+    mu, sd = X.mean(0), X.std(0) + 1e-3
+    net = torch.nn.Sequential(torch.nn.Linear(OBS_DIM, 512), torch.nn.ReLU(), torch.nn.Linear(512, 512),
+                              torch.nn.ReLU(), torch.nn.Linear(512, ACTION_DIM * horizon))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, train_steps)
+    g = torch.Generator().manual_seed(0)
+    t0 = time.time()
+    for it in range(train_steps):
+        i = torch.randint(0, N, (256,), generator=g)
+        loss = torch.nn.functional.mse_loss(net((X[i] - mu) / sd), Y[i])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if verbose and (it + 1) % 5000 == 0:
+            print(f"[bc-check] step {it + 1}/{train_steps} loss {loss.item():.4f} {time.time() - t0:.0f}s",
+                  file=sys.stderr, flush=True)
+    env = AirPodsEnv()
+    reached = []
+    for s in range(eval_seeds):
+        obs, info = env.reset(seed=seed0 + s)
+        done = False
+        while not done:
+            with torch.no_grad():
+                chunk = net((torch.tensor(obs) - mu) / sd).numpy().reshape(horizon, ACTION_DIM)
+            for a in chunk[:execute]:
+                obs, _, term, trunc, info = env.step(np.clip(a, -1, 1))
+                done = term or trunc
+                if done:
+                    break
+        reached.append(info["stage_reached"])
+        if verbose:
+            print(f"[bc-check] eval seed {seed0 + s}: max stage {info['max_stage']}, success {info['success']}",
+                  file=sys.stderr, flush=True)
+    reached = np.asarray(reached)
+    return {"bc-mlp-chunk": {"per_stage": reached.mean(0), "overall": float(reached[:, 7].mean()),
+                             "avg": float(reached.mean()), "mean_steps": float("nan"), "n": eval_seeds,
+                             "insert_attempts_per_pod": float("nan")}}
+
+
 def _noise_from_args(a) -> DemoNoise:
     return DemoNoise.off() if a.noise == "off" else DemoNoise()
 
@@ -1332,7 +1391,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description="Dual-arm AirPods assembly env (flowdpg, Sec. 4).")
     sub = p.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="write a scripted-demonstration dataset (.npz + .json)")
-    g.add_argument("--episodes", type=int, default=80)
+    g.add_argument("--episodes", type=int, default=100)
     g.add_argument("--out", default="data/airpods_demos.npz")
     g.add_argument("--seed0", type=int, default=0)
     g.add_argument("--noise", choices=["default", "off"], default="default")
@@ -1343,6 +1402,10 @@ def main(argv=None):
     me.add_argument("--out", default="demo.gif")
     me.add_argument("--seed", type=int, default=0)
     me.add_argument("--noise", choices=["default", "off"], default="default")
+    bc = sub.add_parser("bc-check", help="train a plain MLP BC policy on a dataset and report per-stage success")
+    bc.add_argument("--data", default="data/airpods_demos.npz")
+    bc.add_argument("--seeds", type=int, default=20)
+    bc.add_argument("--steps", type=int, default=15000)
     a = p.parse_args(argv)
     if a.cmd == "generate":
         t0 = time.time()
@@ -1351,6 +1414,8 @@ def main(argv=None):
               f"{time.time() - t0:.1f}s")
     elif a.cmd == "demo-table":
         print(format_demo_table(demo_table(a.seeds, a.seed0)))
+    elif a.cmd == "bc-check":
+        print(format_demo_table(bc_check(a.data, a.seeds, train_steps=a.steps)))
     elif a.cmd == "media":
         t0 = time.time()
         r = make_media(a.out, a.seed, _noise_from_args(a))
