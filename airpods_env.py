@@ -48,19 +48,27 @@ Grasping (simplification, stated honestly)
 ------------------------------------------
 Arm and finger geoms do not collide with anything (visual + mass only). A grasp is a weld equality
 (hand <-> case/pod) or a connect equality (hand <-> lid tab) that is switched on at the closing edge of the
-gripper command when the pinch point is within GRASP_RADIUS of the object's grasp site and, for the case
-and pods, the finger axis is within GRASP_YAW_TOL of the object's grasp axis and the object is upright.
+gripper command when the pinch point is within GRASP_RADIUS (12 mm pods and lid tab, 15 mm case) of the
+object's grasp site and, for the case and pods, the finger axis is within GRASP_YAW_TOL = 25 deg of the
+object's grasp axis and the object is upright (tilt < 30 deg). Closing with nothing in reach grasps nothing
+until the gripper is opened and closed again.
 It is switched off when the gripper opens. The weld keeps the relative pose at the moment of grasping, so
-grasp errors carry over into the insertion. Objects collide with the table, tray, case pockets and lid.
+grasp errors carry over into the insertion. Objects collide with the table, tray, case pockets and lid;
+arms cannot push anything (the pinch target is kept >= 8 mm above the table by the workspace clamp).
 
 Randomisation (reset): case origin (0.50, 0.08) +- 0.02 m in x and y, yaw +- 0.25 rad; each pod
 +- 0.01 m around its tray spot (tray at (0.50, -0.12), R pod at tray y - 0.03, L pod at y + 0.03), yaw +- 0.25 rad.
 Lid hinge: range [0, 1.92] rad, frictionloss 0.02 N m (about 6x the lid's gravity torque), so it stays put.
 
 Stages (privileged detector `detect_stage`, reads sim state only): info["stage"] in 0..8 is the largest k
-whose condition C_k holds:  C1 case held;  C2 + lid open (> 1.3 rad);  C3 + R pod held;  C4 case held, lid not
-closed, R pod seated;  C5 + L pod held;  C6 + both seated (so closing the lid does not dip the stage);  C7 case held, both seated, lid closed (< 0.05 rad);
-C8 both seated, lid closed, case released on the target pad, upright.  info["stage_flags"] (8,) bool are the
+whose condition C_k holds:
+    C1 case held                      C2 C1 + lid open (> 1.3 rad)          C3 C2 + R pod held (not seated)
+    C4 case held, lid not closed, R pod seated                              C5 C4 + L pod held (not seated)
+    C6 C4 + L pod seated (lid "not closed", so closing the lid does not dip the stage)
+    C7 case held, both pods seated, lid closed (< 0.05 rad)
+    C8 both pods seated, lid closed, case released upright on the target pad (within 3 cm of PLACE_POS)
+  "Seated" = pod centre within CLEARANCE + 1 mm of the pocket axis, bottom within 6 mm of the pocket floor,
+  tilt < 10 deg (`pod_seated`).  info["stage_flags"] (8,) bool are the
 stages complete now (k < stage); info["stage_reached"] (8,) bool are the stages ever reached this episode.
 Failures do not end the episode; success (stage 8) terminates it; the time limit (max_steps = 600 = 60 s)
 truncates it. reward = stage - previous stage (negative when a stage is undone).
@@ -76,7 +84,9 @@ info["unstable"] = True and terminated = True; any further step() raises Runtime
 
 Scripted demonstrator (`demo_script`) stands in for teleoperation: waypoints in the action space above,
 closed-loop on privileged poses, with noise (`DemoNoise`: action noise, per-attempt grasp-point error,
-per-attempt slot-position and yaw error) and retries (lift, re-aim, retry; re-grasp a dropped pod).
+per-attempt slot-position and yaw error) and retries (lift, re-aim, retry; re-grasp a dropped pod). The left
+arm lifts the case 3 cm and holds it while the right arm works. `evaluate_policy(make_policy, ...)` runs the
+paper's protocol (retries allowed, per-stage "reached" rates) for any policy, with or without a disturbance.
 
 Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy of the metadata):
     obs (N, 48) float32, actions (N, 10) float32 in [-1, 1], rewards (N,) float32,
@@ -88,9 +98,13 @@ Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy o
   Pixels are not stored: simulation is deterministic, so replaying an episode's actions from its seed
   (`replay_episode`) reproduces it and can be rendered.
 
-CLI:  python airpods_env.py generate --episodes 100 --out data/airpods_demos.npz
-      python airpods_env.py demo-table --seeds 50
-      python airpods_env.py media --out demo.gif
+CLI:  python airpods_env.py generate --episodes 100 --out data/airpods_demos.npz   (about 1 min on 1 core)
+      python airpods_env.py demo-table --seeds 50           per-stage success of the demonstrator
+      python airpods_env.py disturbance-table --seeds 50    demonstrator under each disturbance
+      python airpods_env.py media --out demo.gif            GIF + contact sheet of one demonstration
+      python airpods_env.py bc-check --data data/airpods_demos.npz   chunked-MLP BC headroom check (torch)
+Rendering: MUJOCO_GL defaults to egl here, but mujoco reads it at import; import this module before mujoco
+(or set MUJOCO_GL yourself) to get offscreen rendering.
 """
 from __future__ import annotations
 
@@ -862,16 +876,19 @@ class AirPodsEnv:
         if self.obs_mode == "state":
             return s
         S = self.image_size
-        return {"state": s[:PROPRIO_DIM], "front": self.render_camera("front", S, S),
-                "wrist_left": self.render_camera("left_wrist", S, S),
-                "wrist_right": self.render_camera("right_wrist", S, S)}
+        return {"state": s[:PROPRIO_DIM], "front": self.render_camera("front", S, S, shadows=False),
+                "wrist_left": self.render_camera("left_wrist", S, S, shadows=False),
+                "wrist_right": self.render_camera("right_wrist", S, S, shadows=False)}
 
-    def render_camera(self, camera: str, height: int, width: int) -> np.ndarray:
+    def render_camera(self, camera: str, height: int, width: int, shadows: bool = True) -> np.ndarray:
+        """RGB uint8 (height, width, 3) from a named camera: front, top, left_wrist, right_wrist."""
         key = (height, width)
         if key not in self._renderers:
             self._renderers[key] = mujoco.Renderer(self.model, height, width)
         r = self._renderers[key]
         r.update_scene(self.data, camera=camera)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = shadows
         return r.render().copy()
 
     def render(self, camera: str = "front") -> np.ndarray:
@@ -1278,6 +1295,65 @@ def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, v
     return out
 
 
+def evaluate_policy(make_policy, n_seeds: int = 25, seed0: int = 5000, disturbance: str | None = None,
+                    obs_mode: str = "state", verbose: bool = False) -> dict:
+    """Evaluate a policy with the paper's protocol (Sec. 4: retries allowed, per-stage success = stage reached).
+    make_policy(env, seed) -> act, a callable act(obs) -> action (10,) or a chunk (k, 10) executed in full,
+    or None to stop early. Returns {"per_stage" (8,), "overall", "avg", "mean_steps", "n",
+    "disturbance_fired" (fraction), "success_given_fired"}."""
+    env = AirPodsEnv(obs_mode=obs_mode, disturbance=disturbance)
+    reached, steps, fired, succ = [], [], [], []
+    for s in range(n_seeds):
+        obs, info = env.reset(seed=seed0 + s)
+        act = make_policy(env, seed0 + s)
+        done = False
+        while not done:
+            a = act(obs)
+            if a is None:
+                break
+            for ai in np.asarray(a, np.float32).reshape(-1, ACTION_DIM):
+                obs, _, term, trunc, info = env.step(np.clip(ai, -1.0, 1.0))
+                done = term or trunc
+                if done:
+                    break
+        reached.append(info["stage_reached"])
+        steps.append(info["t"])
+        fired.append(info["disturbance_fired"])
+        succ.append(info["success"])
+        if verbose:
+            print(f"[evaluate] seed {seed0 + s}: max stage {info['max_stage']}, success {info['success']}, "
+                  f"disturbed {info['disturbance_fired']}", file=sys.stderr, flush=True)
+    env.close()
+    reached, fired, succ = np.asarray(reached), np.asarray(fired), np.asarray(succ)
+    return {"per_stage": reached.mean(0), "overall": float(reached[:, 7].mean()), "avg": float(reached.mean()),
+            "mean_steps": float(np.mean(steps)), "n": n_seeds, "insert_attempts_per_pod": float("nan"),
+            "disturbance_fired": float(fired.mean()),
+            "success_given_fired": float(succ[fired].mean()) if fired.any() else float("nan")}
+
+
+def scripted_policy(noise: DemoNoise | None = None):
+    """make_policy for evaluate_policy that runs the scripted demonstrator (closed loop on sim state)."""
+    noise = DemoNoise() if noise is None else noise
+
+    def make(env, seed):
+        gen = demo_script(env, noise, np.random.default_rng([seed, 12345]))
+        return lambda obs: next(gen, None)
+
+    return make
+
+
+def disturbance_table(seeds: int = 50, seed0: int = 1000, noise: DemoNoise | None = None) -> str:
+    """Recovery of the scripted demonstrator under each disturbance (paper Table tab:q2_disturbance)."""
+    lines = ["| disturbance | fired | success (all stages) | success when fired | mean steps |", "|---|---|---|---|---|"]
+    for dist in (None,) + DISTURBANCES:
+        r = evaluate_policy(scripted_policy(noise), seeds, seed0, disturbance=dist)
+        sgf = "-" if dist is None else f"{100 * r['success_given_fired']:.0f}%"
+        lines.append(f"| {dist or 'none'} | {100 * r['disturbance_fired']:.0f}% | {100 * r['overall']:.0f}% | "
+                     f"{sgf} | {r['mean_steps']:.0f} |")
+        print(f"[disturbance-table] {dist}: done", file=sys.stderr, flush=True)
+    return "\n".join(lines)
+
+
 def format_demo_table(tab: dict) -> str:
     hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps", "insert tries/pod"]
     lines = ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
@@ -1402,6 +1478,10 @@ def main(argv=None):
     me.add_argument("--out", default="demo.gif")
     me.add_argument("--seed", type=int, default=0)
     me.add_argument("--noise", choices=["default", "off"], default="default")
+    dt = sub.add_parser("disturbance-table", help="scripted demonstrator under each disturbance")
+    dt.add_argument("--seeds", type=int, default=50)
+    dt.add_argument("--seed0", type=int, default=1000)
+    dt.add_argument("--noise", choices=["default", "off"], default="default")
     bc = sub.add_parser("bc-check", help="train a plain MLP BC policy on a dataset and report per-stage success")
     bc.add_argument("--data", default="data/airpods_demos.npz")
     bc.add_argument("--seeds", type=int, default=20)
@@ -1414,6 +1494,8 @@ def main(argv=None):
               f"{time.time() - t0:.1f}s")
     elif a.cmd == "demo-table":
         print(format_demo_table(demo_table(a.seeds, a.seed0)))
+    elif a.cmd == "disturbance-table":
+        print(disturbance_table(a.seeds, a.seed0, _noise_from_args(a)))
     elif a.cmd == "bc-check":
         print(format_demo_table(bc_check(a.data, a.seeds, train_steps=a.steps)))
     elif a.cmd == "media":

@@ -314,3 +314,12 @@ def test_pixel_observations():
     frame = env.render()
     assert frame.shape == (480, 640, 3)
     env.close()
+
+
+def test_evaluate_policy_protocol():
+    r = E.evaluate_policy(E.scripted_policy(E.DemoNoise.off()), n_seeds=2, seed0=11, disturbance="reopen")
+    assert r["n"] == 2 and r["overall"] == 1.0 and r["disturbance_fired"] == 1.0
+    np.testing.assert_array_equal(r["per_stage"], np.ones(8))
+    # a policy that does nothing reaches no stage
+    r0 = E.evaluate_policy(lambda env, seed: (lambda obs: np.zeros((50, 10))), n_seeds=1, seed0=0)
+    assert r0["overall"] == 0.0 and r0["per_stage"].sum() == 0.0 and r0["mean_steps"] == E.MAX_STEPS
