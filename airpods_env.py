@@ -525,7 +525,8 @@ class AirPodsEnv:
         self._jacr = np.zeros((3, self.model.nv))
         self._q_lo = PANDA_RANGES[:, 0] + 0.01
         self._q_hi = PANDA_RANGES[:, 1] - 0.01
-        self._pinch_sid = [self.ids.site["left_pinch"], self.ids.site["right_pinch"]]
+        self._pinch_sid = np.array([self.ids.site["left_pinch"], self.ids.site["right_pinch"]])
+        self._obj_bid = np.array([self.ids.body[k] for k in ("case", "pod_R", "pod_L")])
         self.action_space = Box(-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
         if obs_mode == "state":
             self.observation_space = Box(np.full(OBS_DIM, -np.inf, np.float32), np.full(OBS_DIM, np.inf, np.float32))
@@ -752,17 +753,17 @@ class AirPodsEnv:
                                "simulation went unstable; call reset() before step()")
         a, clipped = self.check_action(action)
         m, d, ids = self.model, self.data, self.ids
-        # 1) integrate Cartesian targets, clamp to workspace, leash to the measured pinch point
+        # 1) integrate Cartesian targets (both arms), clamp to workspace, leash to the measured pinch point
+        U = a.reshape(2, 5)
+        p_meas = d.site_xpos[self._pinch_sid]
+        p = np.clip(self._p_cmd + U[:, :3] * DPOS_SCALE, WORKSPACE_LO, WORKSPACE_HI)
+        off = p - p_meas
+        n = np.sqrt((off * off).sum(1, keepdims=True))
+        self._p_cmd = np.where(n <= LEASH, p, p_meas + off * (LEASH / np.maximum(n, 1e-12)))
+        self._yaw_cmd = np.clip(self._yaw_cmd + U[:, 3] * DYAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
         for i in range(2):
-            u = a[5 * i:5 * i + 5]
-            p_meas, _ = self.pinch_pose(i)
-            p = np.clip(self._p_cmd[i] + u[:3] * DPOS_SCALE, WORKSPACE_LO, WORKSPACE_HI)
-            off = p - p_meas
-            n = np.linalg.norm(off)
-            self._p_cmd[i] = p if n <= LEASH else p_meas + off * (LEASH / n)
-            self._yaw_cmd[i] = min(YAW_LIMIT, max(-YAW_LIMIT, self._yaw_cmd[i] + u[3] * DYAW_SCALE))
             # 2) gripper / grasp equalities
-            close = u[4] > 0.0
+            close = U[i, 4] > 0.0
             if close and not self._grip_closed[i]:
                 obj = self._graspable(i)
                 if obj is not None:
@@ -782,10 +783,11 @@ class AirPodsEnv:
         self._t += 1
         unstable = self._check_unstable()
         si = self.stage_info()
-        self._reached |= si.flags
-        self._max_stage = max(self._max_stage, si.stage)
-        if not unstable and self._maybe_disturb(si):
-            si = self.stage_info()
+        if not unstable:  # an exploded state must not count as progress
+            self._reached |= si.flags
+            self._max_stage = max(self._max_stage, si.stage)
+            if self._maybe_disturb(si):
+                si = self.stage_info()
         reward = float(si.stage - self._stage) if not unstable else 0.0
         self._stage = si.stage
         success = si.stage == 8 and not unstable
@@ -854,21 +856,22 @@ class AirPodsEnv:
 
     # ---------------- observations / rendering ----------------
     def _state_vector(self) -> np.ndarray:
+        """The (48,) state observation, layout OBS_LAYOUT (gathered with precomputed index arrays)."""
         d, ids = self.data, self.ids
         out = np.empty(OBS_DIM, np.float64)
-        for i in range(2):
-            p, yaw = self.pinch_pose(i)
-            o = 13 * i
-            out[o:o + 3] = p
-            out[o + 3:o + 5] = (np.sin(yaw), np.cos(yaw))
-            out[o + 5] = d.qpos[ids.finger_qadr[i]].sum() / (2 * FINGER_OPEN)
-            out[o + 6:o + 13] = d.qpos[ids.arm_qadr[i]]
-        for name, o in (("case", 26), ("pod_R", 34), ("pod_L", 41)):
-            b = ids.body[name]
-            q = d.xquat[b]
-            out[o:o + 3] = d.xpos[b]
-            out[o + 3:o + 7] = q if q[0] >= 0 else -q
-        out[33] = d.qpos[ids.lid_qadr]
+        sx = d.site_xmat[self._pinch_sid]  # (2, 9): yaw of the hand x axis = atan2(R10, R00)
+        yaw = np.arctan2(sx[:, 3], sx[:, 0])
+        arm = out[:26].reshape(2, 13)
+        arm[:, 0:3] = d.site_xpos[self._pinch_sid]
+        arm[:, 3] = np.sin(yaw)
+        arm[:, 4] = np.cos(yaw)
+        arm[:, 5] = d.qpos[ids.finger_qadr].sum(1) / (2 * FINGER_OPEN)
+        arm[:, 6:13] = d.qpos[ids.arm_qadr]
+        q = d.xquat[self._obj_bid]
+        q *= np.where(q[:, :1] >= 0, 1.0, -1.0)
+        out[26:29], out[29:33], out[33] = d.xpos[self._obj_bid[0]], q[0], d.qpos[ids.lid_qadr]
+        out[34:37], out[37:41] = d.xpos[self._obj_bid[1]], q[1]
+        out[41:44], out[44:48] = d.xpos[self._obj_bid[2]], q[2]
         return out.astype(np.float32)
 
     def _obs(self):
