@@ -9,9 +9,9 @@ One update = forward, backward and AdamW step of the actor, on the same DiT, cri
   bptt     vanilla DPG through T Euler steps (App. A, discrete form) + the BC/cons terms
   adjoint  vanilla DPG by the adjoint recursion (App. A, adjoint form) + the BC/cons terms
 Time: median over --repeats, the methods interleaved so that machine noise hits them alike.
-Memory: on CUDA, peak allocated bytes during the update; on CPU, the bytes of tensors autograd saves for
-backward, summed up to the peak (the activation memory that grows with T), since CPU peak RSS is not
-attributable to one call.
+Memory: on CUDA, peak allocated bytes during the update; on CPU, the peak bytes of tensors autograd holds
+for backward at one time (the activation memory that grows with T), since CPU peak RSS is not attributable
+to one call.
 """
 import argparse
 import statistics
@@ -27,20 +27,28 @@ PRESETS = {"cpu": dict(dim=256, depth=4, heads=8, horizon=16, action_dim=14, sta
            "paper": dict(dim=1024, depth=14, heads=16, horizon=30, action_dim=14, state_dim=1024, batch=256)}
 
 
+class Saved:
+    """A tensor autograd saved for backward; its bytes leave the count when the graph frees it."""
+
+    def __init__(self, t, counter):
+        self.t, self.counter, self.nbytes = t, counter, t.numel() * t.element_size()
+        counter.now += self.nbytes
+        counter.peak = max(counter.peak, counter.now)
+
+    def __del__(self):
+        self.counter.now -= self.nbytes
+
+
 class SavedBytes:
-    """Counts bytes autograd keeps for backward (a tensor saved twice is counted twice)."""
+    """Peak bytes of tensors that autograd holds for backward at one time (a tensor saved twice, or a saved
+    view of a parameter, is counted each time): the activation memory that BPTT grows with T."""
 
     def __init__(self):
         self.now = self.peak = 0
 
-    def pack(self, t):
-        self.now += t.numel() * t.element_size()
-        self.peak = max(self.peak, self.now)
-        return t
-
     def __enter__(self):
         self.now = self.peak = 0
-        self.ctx = torch.autograd.graph.saved_tensors_hooks(self.pack, lambda t: t)
+        self.ctx = torch.autograd.graph.saved_tensors_hooks(lambda t: Saved(t, self), lambda p: p.t)
         self.ctx.__enter__()
         return self
 

@@ -108,10 +108,11 @@ def flow_terms(v, s, x1, x0=None, t=None, generator=None):
     return {"x0": x0, "t": t, "x_t": x_t, "u_t": u_t, "v_t": v(x_t, t, s)}
 
 
-def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, generator=None):
+def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, generator=None, diagnostics=True):
     """Actor loss L_FlowDPG + mu_cons L_cons (Eqs. flowdpgloss, cons) -> (loss, metrics).
 
     lam = 0 or q_fn = None is plain flow-matching BC (+ the consistency term); the critic is then not queried.
+    diagnostics=False skips the Q-discrepancy |Q(s, a_hat) - Q(s, x1)| (two extra critic passes).
     """
     f = flow_terms(v, s, x1, x0, t, generator)
     x0, t, x_t, u_t, v_t = f["x0"], f["t"], f["x_t"], f["u_t"], f["v_t"]
@@ -127,10 +128,10 @@ def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, gener
         u_star = (a_hat + delta) - x0                                            # Eq. (target)
         distill = sq_norm(v_t - u_star).mean()                                   # L_distill
         loss = loss + lam * distill                                              # Eq. (flowdpgloss)
-        with torch.no_grad():
-            q_disc = (q_fn(s, a_hat) - q_fn(s, x1)).abs().mean().item()
-        m.update({"actor/distill": distill.item(), "actor/g_norm": sq_norm(g).sqrt().mean().item(),
-                  "actor/q_disc": q_disc})
+        m.update({"actor/distill": distill.item(), "actor/g_norm": sq_norm(g).sqrt().mean().item()})
+        if diagnostics:
+            with torch.no_grad():
+                m["actor/q_disc"] = (q_fn(s, a_hat) - q_fn(s, x1)).abs().mean().item()
     m["actor/loss"] = loss.item()
     return loss, m
 

@@ -6,7 +6,8 @@ demonstrations are bimodal. Three sequential stages (so SARM has something to le
 
     stage 1  key   : touch the key (it then rides with the agent)
     stage 2  gate  : carry the key past the block (y > GATE_Y after stage 1)
-    stage 3  goal  : reach the goal disc at (0, 0.8) with stages 1-2 done  -> success, terminated
+    stage 3  goal  : reach the goal disc (centre (0, 0.85), radius 0.2, against the top wall) with stages
+                     1-2 done  -> success, terminated
 
 Time limit MAX_STEPS; reaching it without success ends the episode too (``truncated`` is True; time is
 in the observation, so the trainer treats it as terminal).
@@ -37,8 +38,8 @@ BLOCK_HALF = (0.4, 0.15)          # static block, centred at the origin
 KEY_RADIUS = 0.12                 # touch distance (agent centre to key centre)
 GATE_Y = 0.2                      # carrying the key above this line completes the gate stage
 GATE_WAYPOINTS = ((-0.7, 0.3), (0.7, 0.3))
-GOAL = (0.0, 0.8)
-GOAL_RADIUS = 0.15
+GOAL = (0.0, 0.85)
+GOAL_RADIUS = 0.2
 DT = 0.05                         # control period, seconds
 SUBSTEPS = 2
 V_MAX = 1.0                       # units / s at |a| = 1

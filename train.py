@@ -210,9 +210,9 @@ def make_agent(cfg, obs_dim, act_dim, method):
     actor = VelocityField(dcfg).to(cfg.device)
     head = ValueHead(obs_dim, cfg.horizon * act_dim, IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden,
                                                                cfg.critic_layers)).to(cfg.device)
-    opt_a = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay)
+    opt_a = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay, fused=True)
     critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
-    opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay)
+    opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay, fused=True)
     return Agent(actor, head, opt_a, opt_c, method)
 
 
@@ -220,15 +220,16 @@ def flowdpg_cfg(cfg):
     return FlowDPGConfig(cfg.alpha, cfg.eps, cfg.lambda_max, cfg.n_warmup, cfg.mu_cons, cfg.use_cons, cfg.adaptive)
 
 
-def update(ag: Agent, b, cfg, k):
-    """One learner step k (Algorithm alg:main, lines 5-14): actor, then critics and V, then EMA targets."""
+def update(ag: Agent, b, cfg, k, diagnostics=True):
+    """One learner step k (Algorithm alg:main, lines 5-14): actor, then critics and V, then EMA targets.
+    diagnostics=False skips the logged-only extras (Q-discrepancy, V and min-Q means)."""
     fcfg = flowdpg_cfg(cfg)
     lam = 0.0 if ag.method == "bc" else lambda_schedule(k, cfg.lambda_max, cfg.n_warmup)
     q_fn = lambda s, a: ag.head.q_min(s, a)
     # ---- actor: Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)
     ag.opt_actor.zero_grad(set_to_none=True)
     if ag.method in ("bc", "flowdpg"):
-        loss, m = flowdpg_loss(ag.actor, q_fn, b["s"], b["a"], lam, fcfg)
+        loss, m = flowdpg_loss(ag.actor, q_fn, b["s"], b["a"], lam, fcfg, diagnostics=diagnostics)
         loss.backward()
     else:                                   # vanilla DPG through the ODE (App. A), blended with L_BC
         loss, m = flowdpg_loss(ag.actor, None, b["s"], b["a"], lam, fcfg)   # (1 - lam) L_BC + mu L_cons
@@ -253,10 +254,11 @@ def update(ag: Agent, b, cfg, k):
         torch.nn.utils.clip_grad_norm_(ag.opt_critic.param_groups[0]["params"], cfg.grad_clip)
         ag.opt_critic.step()
         update_targets(ag.head, cfg.rho)
-        with torch.no_grad():
-            m.update({"critic/v_loss": lv.item(), "critic/q_loss": lq.item(),
-                      "critic/v_mean": ag.head.value(b["s"]).mean().item(),
-                      "critic/q_min_mean": ag.head.q_min(b["s"], b["a"]).mean().item()})
+        m.update({"critic/v_loss": lv.item(), "critic/q_loss": lq.item()})
+        if diagnostics:
+            with torch.no_grad():
+                m.update({"critic/v_mean": ag.head.value(b["s"]).mean().item(),
+                          "critic/q_min_mean": ag.head.q_min(b["s"], b["a"]).mean().item()})
     for key, val in m.items():
         if not np.isfinite(val):
             raise FloatingPointError(f"{key} became {val} at {ag.method} step {k}; stopping (last checkpoint kept)")
@@ -382,7 +384,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         else:
             b = sample(off_buf, cfg.batch_size, gen)
         ag.actor.train()
-        m = update(ag, b, cfg, k + (cfg.n_off if online else 0))
+        m = update(ag, b, cfg, k + (cfg.n_off if online else 0), diagnostics=k % cfg.log_every == 0 or k == n_steps)
         if online and k % cfg.n_sync == 0:                                          # sync pi_theta to deployment
             deployed.load_state_dict(ag.actor.state_dict())
         if cfg.env == "toy" and ag.method != "bc" and k % cfg.diag_every == 0:
@@ -419,21 +421,24 @@ def plot_curves(metrics_path, out):
     rows = [json.loads(l) for l in open(metrics_path) if l.strip()]
     keys = ["actor/loss", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err", "actor/q_disc",
             "diag/cos_flowdpg_bptt", "critic/v_mean"]
+    phases = [p for p in dict.fromkeys(r["phase"] for r in rows) if p != "sarm"]
+    colors = {p: f"C{i}" for i, p in enumerate(phases)}
     fig, axes = plt.subplots(2, 4, figsize=(16, 6.5))
     for ax, key in zip(axes.flat, keys):
-        for phase in dict.fromkeys(r["phase"] for r in rows):
+        for phase in phases:
             pts = [(r["step"], r[key]) for r in rows if r["phase"] == phase and key in r]
             if phase.endswith("online"):
                 pts = [(s + next((r["step"] for r in rows[::-1] if r["phase"] == phase.replace("online", "offline")), 0), y)
                        for s, y in pts]
             if pts:
-                ax.plot(*zip(*pts), label=phase, lw=1)
+                ax.plot(*zip(*pts), label=phase, lw=1, color=colors[phase])
         ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||", "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
                       "diag/cos_flowdpg_bptt": "cos(FlowDPG update, BPTT-DPG grad)"}.get(key, key), fontsize=9)
         ax.set_xlabel("learner step", fontsize=8)
         if key in ("actor/proj_err", "critic/q_loss", "critic/v_loss"):
             ax.set_yscale("log")
-    axes.flat[0].legend(fontsize=7)
+    handles = [plt.Line2D([], [], color=colors[p], label=p) for p in phases]
+    axes.flat[0].legend(handles=handles, fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
@@ -504,6 +509,7 @@ def run_one(cfg):
                           np.concatenate([e["progress"] for e in ann]), len(spec["stage_names"]),
                           SARMConfig(steps=cfg.sarm_steps), seed=cfg.seed)
     sarm.to("cpu")
+    logger.truncate("sarm", -1)                         # one SARM line per run, also after --resume
     logger.log("sarm", 0, sm)
     off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
 
@@ -560,7 +566,7 @@ def write_table(results, spec, run, caption):
         json.dump(results, open(os.path.join(run, "results.json"), "w"), indent=2)
 
 
-def summarize_seeds(all_results, spec, out_dir):
+def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
     """Mean +- std over seeds, one row per method (the README table)."""
     cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
     head = ["method"] + [c.replace("stage/", "") for c in cols]
@@ -569,10 +575,12 @@ def summarize_seeds(all_results, spec, out_dir):
         cells = [name]
         for c in cols:
             x = np.array([r[name][c] for r in all_results]) * (1 if c == "return" else 100)
-            cells.append(f"{x.mean():.2f} ± {x.std():.2f}" if c == "return" else f"{x.mean():.0f} ± {x.std():.0f}%")
+            sd = x.std(ddof=1) if len(x) > 1 else 0.0
+            cells.append(f"{x.mean():.2f} ± {sd:.2f}" if c == "return" else f"{x.mean():.0f} ± {sd:.0f}%")
         lines.append("| " + " | ".join(cells) + " |")
     text = "\n".join(lines)
-    print(f"\nmean ± std over {len(all_results)} seeds (std: population, across seeds)\n{text}")
+    text = f"mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each\n\n{text}"
+    print(f"\n{text}")
     os.makedirs(out_dir, exist_ok=True)
     open(os.path.join(out_dir, "summary.md"), "w").write(text + "\n")
 
@@ -580,6 +588,11 @@ def summarize_seeds(all_results, spec, out_dir):
 # ============================================================================ command line
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description="FlowDPG training (Algorithm alg:main)")
+
+    def one_line_error(msg):                # bad input: one clear line, no usage dump, no traceback
+        print(f"train.py: error: {msg} (see python train.py --help)", file=sys.stderr)
+        sys.exit(2)
+    p.error = one_line_error
     p.add_argument("--env", choices=sorted(ENVS), default="toy")
     p.add_argument("--method", choices=(*METHODS, "all"), default="all")
     p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="default: the env's preset")
@@ -618,7 +631,7 @@ def main(argv=None):
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
         all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]
-        summarize_seeds(all_res, ENVS[cfg.env], base)
+        summarize_seeds(all_res, ENVS[cfg.env], base, seeds, cfg.eval_episodes)
         return all_res
     return run_one(cfg)
 
