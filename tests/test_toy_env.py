@@ -21,7 +21,7 @@ def test_reset_is_seeded_and_api_shapes():
     assert o1.shape == env.observation_space.shape == (5,)
     assert env.action_space.shape == (2,) and info["stage"] == 0 and info["stage_flags"].shape == (3,)
     o, r, term, trunc, info = env.step(np.array([0.0, 5.0]))        # out of range: clipped to |a| <= 1
-    np.testing.assert_allclose(o[:2], o1[:2] + [0.0, toy_env.STEP], atol=1e-7)
+    np.testing.assert_allclose(o[:2], o3[:2] + [0.0, toy_env.STEP], atol=1e-7)
 
 
 def test_bad_actions_raise_clear_errors():
