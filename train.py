@@ -444,8 +444,10 @@ def plot_curves(metrics_path, out):
     plt.close(fig)
 
 
-def plot_toy_rollouts(results, head, norm, out):
-    """Rollout paths of each method over the learned value landscape V_psi (key held, time 0.3)."""
+def plot_toy_rollouts(results, policies, head, norm, out):
+    """Top: rollout paths of each method over the learned value landscape V_psi (key held, time 0.3).
+    Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed states, as the paths
+    p + STEP * cumsum(a) they would trace in free motion."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -455,20 +457,32 @@ def plot_toy_rollouts(results, head, norm, out):
     with torch.no_grad():
         V = head.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=head.v[0].weight.device))
     V = V.cpu().numpy().reshape(X.shape)
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 5))
-    for ax, (name, eps) in zip(np.atleast_1d(axes), results.items()):
-        im = ax.contourf(X, Y, V, levels=30, cmap="viridis")
-        bx, by = toy_env.BLOCK_HALF
-        ax.add_patch(plt.Rectangle((-bx, -by), 2 * bx, 2 * by, color="k"))
-        ax.add_patch(plt.Circle(toy_env.GOAL, toy_env.GOAL_RADIUS, fill=False, color="w", lw=2))
+    probe = np.array([[0.0, -0.85, 0.0, -0.5, 0.0], [-0.6, -0.3, -0.6, -0.3, 0.3], [0.6, -0.3, 0.6, -0.3, 0.3],
+                      [0.0, -0.3, 0.0, -0.3, 0.3], [-0.6, 0.4, -0.6, 0.4, 0.5], [0.6, 0.4, 0.6, 0.4, 0.5]], np.float32)
+    n = len(results)
+    fig, axes = plt.subplots(2, n, figsize=(5 * n, 10), squeeze=False)
+    bx, by = toy_env.BLOCK_HALF
+    for col, (name, eps) in enumerate(results.items()):
+        for row in (0, 1):
+            ax = axes[row, col]
+            im = ax.contourf(X, Y, V, levels=30, cmap="viridis")
+            ax.add_patch(plt.Rectangle((-bx, -by), 2 * bx, 2 * by, color="k"))
+            ax.add_patch(plt.Circle(toy_env.GOAL, toy_env.GOAL_RADIUS, fill=False, color="w", lw=2))
+            ax.set_xlim(-1, 1); ax.set_ylim(-1, 1); ax.set_aspect("equal")
         for e in eps[:30]:
             p = e["obs"][:, :2]
-            ax.plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red", lw=0.8, alpha=0.8)
-            ax.plot(*e["obs"][0, 2:4], "y*", ms=6)
-        ax.set_title(f"{name}: success {np.mean([e['success'] for e in eps]):.0%}")
-        ax.set_xlim(-1, 1); ax.set_ylim(-1, 1); ax.set_aspect("equal")
-    fig.colorbar(im, ax=axes, shrink=0.8, label="V_psi(s) with key held (FlowDPG critic)")
-    fig.savefig(out, dpi=110)
+            axes[0, col].plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red", lw=0.8, alpha=0.8)
+            axes[0, col].plot(*e["obs"][0, 2:4], "y*", ms=6)
+        axes[0, col].set_title(f"{name}\nrollouts, success {np.mean([e['success'] for e in eps]):.0%}", fontsize=10)
+        chunks = policies[name](np.repeat(probe, 16, axis=0))                   # (6 * 16, H, 2) raw actions
+        for k, c in enumerate(chunks):
+            o = probe[k // 16]
+            path = o[:2] + toy_env.STEP * np.cumsum(np.clip(c, -1, 1), axis=0)
+            axes[1, col].plot(*np.vstack([o[:2], path]).T, color="w", lw=0.7, alpha=0.7)
+        axes[1, col].plot(probe[:, 0], probe[:, 1], "ro", ms=4)
+        axes[1, col].set_title(f"{name}\n16 sampled action chunks at 6 states", fontsize=10)
+    fig.colorbar(im, ax=axes, shrink=0.6, label="V_psi(s) with key held (FlowDPG critic)")
+    fig.savefig(out, dpi=100)
     plt.close(fig)
 
 
@@ -517,7 +531,7 @@ def run_one(cfg):
     plan = [("bc", "bc", False), ("flowdpg", "flowdpg", False), ("flowdpg", "flowdpg", True)] \
         if cfg.method == "all" else [(cfg.method, cfg.method, False)] + ([(cfg.method, cfg.method, True)] if cfg.method != "bc" else [])
     names = {"bc": "BC", "flowdpg": "FlowDPG", "bptt": "BPTT-DPG", "adjoint": "Adjoint-DPG"}
-    results, rollouts, agents = {}, {}, {}
+    results, rollouts, policies, agents = {}, {}, {}, {}
     for method, _, online in plan:
         phase = f"{method}_{'online' if online else 'offline'}"
         if online:
@@ -535,6 +549,7 @@ def run_one(cfg):
         ag.actor.eval()
         res, eps = evaluate(spec, make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)),
                             cfg.eval_episodes, cfg.seed)
+        policies[row] = make_policy(copy.deepcopy(ag.actor), norm, cfg, torch.Generator().manual_seed(cfg.seed + 1))
         results[row], rollouts[row] = res, eps
         print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}")
         torch.save({"actor": ag.actor.state_dict(), "head": ag.head.state_dict(), "normalizer": dataclasses.asdict(norm),
@@ -544,7 +559,7 @@ def run_one(cfg):
     plot_curves(os.path.join(run, "metrics.jsonl"), os.path.join(run, "curves.png"))
     if cfg.env == "toy":
         critic = agents.get("flowdpg", next(iter(agents.values()))).head
-        plot_toy_rollouts(rollouts, critic, norm, os.path.join(run, "toy_rollouts.png"))
+        plot_toy_rollouts(rollouts, policies, critic, norm, os.path.join(run, "toy_rollouts.png"))
     print(f"[done] {time.time() - t_start:.0f} s; run folder {run}")
     return results
 
