@@ -101,6 +101,7 @@ Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy o
 CLI:  python airpods_env.py generate --episodes 100 --out data/airpods_demos.npz   (about 1 min on 1 core)
       python airpods_env.py demo-table --seeds 50           per-stage success of the demonstrator
       python airpods_env.py disturbance-table --seeds 50    demonstrator under each disturbance
+      python airpods_env.py clearance-sweep                 insertion vs systematic slot error
       python airpods_env.py media --out demo.gif            GIF + contact sheet of one demonstration
       python airpods_env.py bc-check --data data/airpods_demos.npz   chunked-MLP BC headroom check (torch)
 Rendering: MUJOCO_GL defaults to egl here, but mujoco reads it at import; import this module before mujoco
@@ -1357,6 +1358,19 @@ def disturbance_table(seeds: int = 50, seed0: int = 1000, noise: DemoNoise | Non
     return "\n".join(lines)
 
 
+def clearance_sweep(seed: int = 0) -> str:
+    """One insertion attempt of the R pod (noise off, no retries) with a systematic slot error: goes in or not."""
+    env = AirPodsEnv()
+    lines = ["| slot error | R pod inserted |", "|---|---|"]
+    cases = [(f"x {v:.1f} mm", dict(insert_bias_xy=(v / 1000, 0.0))) for v in (0.0, 1.0, 1.3, 1.6, 2.0)]
+    cases += [(f"y {v:.1f} mm", dict(insert_bias_xy=(0.0, v / 1000))) for v in (1.0, 1.3, 1.6, 2.0)]
+    cases += [(f"yaw {v:.0f} deg", dict(insert_bias_yaw=float(np.deg2rad(v)))) for v in (2, 4, 6, 8, 10, 14)]
+    for name, kw in cases:
+        r = run_demo(env, seed, DemoNoise.off(max_retries=0, **kw), record=False)
+        lines.append(f"| {name} | {'yes' if r['stage_reached'][3] else 'no'} |")
+    return "\n".join(lines)
+
+
 def format_demo_table(tab: dict) -> str:
     hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps", "insert tries/pod"]
     lines = ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
@@ -1485,6 +1499,8 @@ def main(argv=None):
     dt.add_argument("--seeds", type=int, default=50)
     dt.add_argument("--seed0", type=int, default=1000)
     dt.add_argument("--noise", choices=["default", "off"], default="default")
+    cs = sub.add_parser("clearance-sweep", help="one insertion attempt per systematic slot error")
+    cs.add_argument("--seed", type=int, default=0)
     bc = sub.add_parser("bc-check", help="train a plain MLP BC policy on a dataset and report per-stage success")
     bc.add_argument("--data", default="data/airpods_demos.npz")
     bc.add_argument("--seeds", type=int, default=20)
@@ -1499,6 +1515,8 @@ def main(argv=None):
         print(format_demo_table(demo_table(a.seeds, a.seed0)))
     elif a.cmd == "disturbance-table":
         print(disturbance_table(a.seeds, a.seed0, _noise_from_args(a)))
+    elif a.cmd == "clearance-sweep":
+        print(clearance_sweep(a.seed))
     elif a.cmd == "bc-check":
         print(format_demo_table(bc_check(a.data, a.seeds, train_steps=a.steps)))
     elif a.cmd == "media":
