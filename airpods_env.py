@@ -977,12 +977,8 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
         for _ in range(noise.max_retries + 1):
             count(f"grasp_{obj}")
             err = np.r_[rng.normal(0, noise.grasp_xy_std, 2), 0.0] if noise.grasp_xy_std else np.zeros(3)
-            if obj == "lid":
-                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[arm])
-            elif obj == "case":
-                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[arm])
-            else:
-                yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose(obj)[1]), env._yaw_cmd[arm])
+            body = "case" if obj in ("case", "lid") else obj  # finger axis along the body's y axis
+            yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose(body)[1]), env._yaw_cmd[arm])
             yield from set_grip(arm, -1.0, 1)
             p0 = cur(arm)[0]
             above = lambda: env.site_pos(site) + err + np.array([0, 0, 0.06])
