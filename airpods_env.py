@@ -396,7 +396,7 @@ def build_mjcf() -> str:
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
-    <camera name="front" pos="1.25 0 0.75" xyaxes="{_look_at((1.25, 0, 0.75), (0.42, 0, 0.0))}" fovy="45"/>
+    <camera name="front" pos="0.95 0 0.85" xyaxes="{_look_at((0.95, 0, 0.85), (0.5, 0, 0.0))}" fovy="45"/>
     <camera name="top" pos="0.5 0 1.1" xyaxes="0 1 0 -1 0 0" fovy="45"/>
     <geom name="table" type="box" size="0.6 0.7 0.02" pos="0.45 0 -0.02" material="wood"/>
     <geom name="tray" type="box" size="0.045 0.065 {TRAY_TOP / 2}" pos="{_f(tx, ty, TRAY_TOP / 2)}"
