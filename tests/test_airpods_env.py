@@ -59,9 +59,12 @@ def test_seeded_determinism():
     np.testing.assert_array_equal(traj[0], traj[1])
     o_other, _ = e1.reset(seed=8)
     assert np.abs(o_other - traj[0][0]).max() > 1e-3  # a different seed gives a different scene
-    # reset(seed) on a used env reproduces the same start
+    # reset(seed) on a used env (after another episode with grasps) reproduces the same trajectory
+    E.run_demo(e1, 3, E.DemoNoise(), record=False)
     o_again, _ = e1.reset(seed=7)
-    np.testing.assert_array_equal(o_again, traj[0][0])
+    rng = np.random.default_rng(1)
+    seq = [o_again] + [e1.step(rng.uniform(-1, 1, 10))[0] for _ in range(25)]
+    np.testing.assert_array_equal(np.stack(seq), traj[0])
 
 
 # ---------------------------------------------------------------- stage detector on hand-built states
