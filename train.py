@@ -444,7 +444,7 @@ def plot_curves(metrics_path, out):
     plt.close(fig)
 
 
-def plot_toy_rollouts(results, policies, head, norm, out):
+def plot_toy_rollouts(results, policies, head, norm, out, v_label):
     """Top: rollout paths of each method over the learned value landscape V_psi (key held, time 0.3).
     Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed states, as the paths
     p + STEP * cumsum(a) they would trace in free motion."""
@@ -481,7 +481,7 @@ def plot_toy_rollouts(results, policies, head, norm, out):
             axes[1, col].plot(*np.vstack([o[:2], path]).T, color="w", lw=0.7, alpha=0.7)
         axes[1, col].plot(probe[:, 0], probe[:, 1], "ro", ms=4)
         axes[1, col].set_title(f"{name}\n16 sampled action chunks at 6 states", fontsize=10)
-    fig.colorbar(im, ax=axes, shrink=0.6, label="V_psi(s) with key held (FlowDPG critic)")
+    fig.colorbar(im, ax=axes, shrink=0.6, label=v_label)
     fig.savefig(out, dpi=100)
     plt.close(fig)
 
@@ -528,11 +528,12 @@ def run_one(cfg):
     off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
 
     # 3.-4. methods
-    plan = [("bc", "bc", False), ("flowdpg", "flowdpg", False), ("flowdpg", "flowdpg", True)] \
-        if cfg.method == "all" else [(cfg.method, cfg.method, False)] + ([(cfg.method, cfg.method, True)] if cfg.method != "bc" else [])
+    base = "flowdpg" if cfg.method == "all" else cfg.method
+    plan = ([("bc", False)] if cfg.method in ("all", "bc") else []) + \
+           ([(base, False)] + ([(base, True)] if cfg.n_on > 0 else []) if base != "bc" else [])
     names = {"bc": "BC", "flowdpg": "FlowDPG", "bptt": "BPTT-DPG", "adjoint": "Adjoint-DPG"}
     results, rollouts, policies, agents = {}, {}, {}, {}
-    for method, _, online in plan:
+    for method, online in plan:
         phase = f"{method}_{'online' if online else 'offline'}"
         if online:
             ag = agents[method]                         # continue from the offline agent
@@ -558,8 +559,10 @@ def run_one(cfg):
     write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
     plot_curves(os.path.join(run, "metrics.jsonl"), os.path.join(run, "curves.png"))
     if cfg.env == "toy":
-        critic = agents.get("flowdpg", next(iter(agents.values()))).head
-        plot_toy_rollouts(rollouts, policies, critic, norm, os.path.join(run, "toy_rollouts.png"))
+        critic_of = next((m for m in agents if m != "bc"), None)       # BC trains no critic
+        plot_toy_rollouts(rollouts, policies, agents[critic_of or "bc"].head, norm,
+                          os.path.join(run, "toy_rollouts.png"),
+                          f"V_psi(s), key held ({names[critic_of]} critic)" if critic_of else "V_psi untrained (BC only)")
     print(f"[done] {time.time() - t_start:.0f} s; run folder {run}")
     return results
 
