@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+import airpods_env  # noqa: F401  (before anything imports mujoco: it sets MUJOCO_GL=egl)
 import toy_env
 from dit import DiTConfig, VelocityField, sample_actions
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
@@ -56,6 +57,7 @@ class Config:
     device: str = "cpu"           # cpu | cuda
     threads: int = 0              # torch CPU threads (0: torch's default)
     run_dir: str = ""             # default runs/<env>-<method>-s<seed>
+    data_dir: str = "data"        # where dataset files are read from / generated into (airpods)
     # flow policy (dit.py)
     horizon: int = 30             # H
     ode_steps: int = 12           # T, Euler steps at inference
@@ -111,16 +113,59 @@ PRESETS = {
     "toy": dict(threads=1, horizon=8, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256, batch_size=128, alpha=0.25,
                 lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500, n_on=1000, n_sync=500,
                 rollout_every=50, rollout_episodes=8, sarm_steps=1500),
+    # first CPU sizes for AirPods (issue 4): the toy's networks, H = 10 steps (1 s at 10 Hz); untuned
+    "airpods": dict(threads=1, horizon=10, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256,
+                    batch_size=128, alpha=0.25, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500,
+                    n_on=1000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100, eval_episodes=25,
+                    sarm_steps=1500),
 }
 
 
 # ============================================================================ environments
-# The trainer only sees this dict: make() -> env with reset/step, demos(n, seed) -> episodes,
+# The trainer only sees this dict: make() -> env with reset/step, demos(n, seed, data_dir) -> episodes,
 # stage_names, preset.  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
-# success (bool).  --env airpods adds an entry here.
+# success (bool).  Per-stage evaluation reads info["stage_reached"] (stages reached at any time: retries
+# allowed) where the env has it, else info["stage_flags"].
+def stage_time_progress(stage, n_stages):
+    """SARM progress labels from stage labels alone: phi_t = (z_t + time fraction within the current run of
+    z_t) / K, so phi rises linearly through each stage segment and is 1 once all K stages are done."""
+    stage = np.asarray(stage)
+    phi = np.empty(len(stage), np.float32)
+    start = 0
+    for t in range(1, len(stage) + 1):
+        if t == len(stage) or stage[t] != stage[start]:
+            seg = np.arange(t - start)
+            phi[start:t] = (stage[start] + seg / max(t - start, 1)) / n_stages
+            start = t
+    return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
+
+
+def airpods_demos(n, seed, data_dir="data"):
+    """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
+    seed), generated first if absent.  The file stores the observation before each action, so an episode's
+    final observation is taken to be its last stored one (its stage label is the final stage)."""
+    path = os.path.join(data_dir, "airpods_demos.npz" if n == 100 else f"airpods_demos_n{n}.npz")
+    if not os.path.exists(path):
+        print(f"[data] {path} not found: generating {n} scripted demonstrations")
+        airpods_env.generate_dataset(path, episodes=n, seed0=0)
+    d = airpods_env.load_dataset(path)
+    eps = []
+    for e in range(len(d["episode_lengths"])):
+        idx = np.flatnonzero(d["episode_ids"] == e)
+        stage = np.concatenate([d["stages"][idx], d["next_stages"][idx[-1:]]]).astype(np.int64)
+        eps.append({"obs": np.concatenate([d["obs"][idx], d["obs"][idx[-1:]]]), "actions": d["actions"][idx],
+                    "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
+                    "success": bool(d["episode_success"][e])})
+    return eps
+
+
 ENVS = {
-    "toy": dict(make=toy_env.ToyEnv, demos=lambda n, seed: toy_env.generate_demos(n, seed),
+    "toy": dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir: toy_env.generate_demos(n, seed),
                 stage_names=toy_env.STAGE_NAMES, preset="toy"),
+    # Wired for the AirPods run (issue 4); its CPU preset is not tuned yet and online rollouts run in the
+    # learner's process.
+    "airpods": dict(make=lambda: airpods_env.AirPodsEnv(), demos=airpods_demos,
+                    stage_names=airpods_env.STAGE_NAMES, preset="airpods"),
 }
 
 
@@ -275,14 +320,23 @@ def make_policy(actor, norm, cfg, gen):
     return act
 
 
+def progress_of(info, spec):
+    """Privileged progress (only the oracle-reward option uses it); stage / K where the env gives none."""
+    return info.get("progress", info["stage"] / len(spec["stage_names"]))
+
+
+def reached_of(info):
+    return np.array(info.get("stage_reached", info["stage_flags"]))
+
+
 def rollout(spec, policy, seeds):
     """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop)."""
     envs = [spec["make"]() for _ in seeds]
     eps = []
     for env, sd in zip(envs, seeds):
         o, info = env.reset(seed=int(sd))
-        eps.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [info["progress"]],
-                    "success": False, "return": 0.0, "flags": info["stage_flags"]})
+        eps.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
+                    "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False})
     active = list(range(len(envs)))
     while active:
         chunks = policy(np.stack([eps[i]["obs"][-1] for i in active]))
@@ -292,9 +346,9 @@ def rollout(spec, policy, seeds):
                 o, r, term, trunc, info = envs[i].step(a)
                 e = eps[i]
                 e["obs"].append(o); e["actions"].append(a); e["stage"].append(info["stage"])
-                e["progress"].append(info["progress"]); e["return"] += r; e["flags"] = info["stage_flags"]
+                e["progress"].append(progress_of(info, spec)); e["return"] += r; e["flags"] = reached_of(info)
                 if term or trunc:
-                    e["success"] = info["success"]
+                    e["success"], e["unstable"] = info["success"], bool(info.get("unstable", False))
                     break
             else:
                 still.append(i)
@@ -376,10 +430,15 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
             seeds = [5_000_000 + 10_000 * cfg.seed + n_eps + i for i in range(cfg.rollout_episodes)]
             eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen), seeds)
             n_eps += len(eps)
-            ch = chunk_episodes(eps, cfg.horizon)
-            on_buf = cat_buffers(on_buf, to_tensors(ch, label_rewards(ch, sarm, sarm_rcfg(cfg), cfg.oracle_reward),
-                                                    norm, cfg.device))
-        if online:                                                                  # 1:1 mini-batch
+            bad = [sd for sd, e in zip(seeds, eps) if e["unstable"]]
+            if bad:                                        # unstable simulation: reported and discarded
+                print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s), seeds {bad}")
+                eps = [e for e in eps if not e["unstable"]]
+            if eps:
+                ch = chunk_episodes(eps, cfg.horizon)
+                r = label_rewards(ch, sarm, sarm_rcfg(cfg), cfg.oracle_reward)
+                on_buf = cat_buffers(on_buf, to_tensors(ch, r, norm, cfg.device))
+        if online and on_buf is not None:                                           # 1:1 mini-batch
             b = cat_buffers(sample(off_buf, cfg.batch_size // 2, gen), sample(on_buf, cfg.batch_size - cfg.batch_size // 2, gen))
         else:
             b = sample(off_buf, cfg.batch_size, gen)
@@ -496,7 +555,7 @@ def run_one(cfg):
     if cfg.resume and os.path.exists(cfg_path):
         saved = json.load(open(cfg_path))
         diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                if k not in ("resume", "run_dir", "device") and saved.get(k) != v}
+                if k not in ("resume", "run_dir", "data_dir", "device") and saved.get(k) != v}
         if diff:
             raise ValueError(f"--resume with a config that differs from {cfg_path}: {diff}")
     elif os.path.exists(os.path.join(run, "metrics.jsonl")) and not cfg.resume:
@@ -509,7 +568,7 @@ def run_one(cfg):
     t_start = time.time()
 
     # 1. demonstrations D_off
-    demos = spec["demos"](cfg.n_demos, cfg.seed)
+    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir)
     print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "
           f"demo success {np.mean([e['success'] for e in demos]):.0%}")
     norm = Normalizer.fit(demos)
@@ -618,6 +677,7 @@ def parse_args(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="run several seeds and print mean ± std")
     p.add_argument("--device", default="cpu")
     p.add_argument("--run-dir", default="")
+    p.add_argument("--data-dir", default="data")
     p.add_argument("--resume", action="store_true")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
                  "horizon", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes", "sarm_steps"):
@@ -628,11 +688,12 @@ def parse_args(argv=None):
     p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
     p.add_argument("--oracle-reward", action="store_true", help="use the env's privileged stage/progress, not SARM")
     a = p.parse_args(argv)
-    cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, resume=a.resume,
+    cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
+                 resume=a.resume,
                  use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward)
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or ENVS[a.env]["preset"]])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
-                 and k not in ("env", "method", "seed", "device", "run_dir", "resume", "oracle_reward")}
+                 and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}
     for k, v in overrides.items():
         if type(v) is int and v < (1 if k not in ("n_on", "n_warmup") else 0):
             p.error(f"--{k.replace('_', '-')} must be {'>= 0' if k in ('n_on', 'n_warmup') else 'positive'}, got {v}")

@@ -99,3 +99,19 @@ def test_bptt_and_adjoint_updates_agree():
     for p1, p2 in zip(a1.actor.parameters(), a2.actor.parameters()):
         torch.testing.assert_close(p1, p2, rtol=1e-4, atol=1e-6)
     assert max((p1 - p0).abs().max() for p1, p0 in zip(a1.actor.parameters(), a0.actor.parameters())) > 1e-5
+
+
+def test_stage_time_progress_labels():
+    phi = train.stage_time_progress([0, 0, 1, 1, 1, 2], n_stages=2)
+    assert phi == pytest.approx([0.0, 0.25, 0.5, 0.5 + 1 / 6, 0.5 + 2 / 6, 1.0])
+
+
+def test_airpods_is_wired_into_the_trainer(tmp_path):
+    run = str(tmp_path / "run")
+    res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4", "--rollout-every", "4",
+                      "--rollout-episodes", "1", "--eval-episodes", "1", "--sarm-steps", "10", "--log-every", "2",
+                      "--ckpt-every", "4", "--batch-size", "8", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+    assert list(res) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
+    assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
+    assert os.path.exists(tmp_path / "data" / "airpods_demos_n3.npz")
+    assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
