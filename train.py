@@ -246,7 +246,6 @@ class Agent:
     opt_actor: torch.optim.Optimizer
     opt_critic: torch.optim.Optimizer
     method: str
-    step: int = 0
 
 
 def make_agent(cfg, obs_dim, act_dim, method):
@@ -626,13 +625,20 @@ def run_one(cfg):
     return results
 
 
-def write_table(results, spec, run, caption):
+def table_columns(spec):
     cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
-    head = ["method"] + [c.replace("stage/", "") for c in cols]
+    return cols, ["method"] + [c.replace("stage/", "") for c in cols]
+
+
+def markdown_table(head, rows):
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] +
+                     ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def write_table(results, spec, run, caption):
+    cols, head = table_columns(spec)
     fmt = lambda c, v: f"{v:.2f}" if c == "return" else f"{100 * v:.0f}%"
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join([name] + [fmt(c, r[c]) for c in cols]) + " |" for name, r in results.items()]
-    text = "\n".join(lines)
+    text = markdown_table(head, [[name] + [fmt(c, r[c]) for c in cols] for name, r in results.items()])
     print(f"\n{caption}\n{text}\n")
     if run:
         open(os.path.join(run, "results.md"), "w").write(f"{caption}\n\n{text}\n")
@@ -644,19 +650,17 @@ def write_table(results, spec, run, caption):
 
 
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
-    """Mean +- std over seeds, one row per method (the README table)."""
-    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
-    head = ["method"] + [c.replace("stage/", "") for c in cols]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    """Mean +- sample std over seeds, one row per method (the README table)."""
+    cols, head = table_columns(spec)
+    rows = []
     for name in all_results[0]:
         cells = [name]
         for c in cols:
             x = np.array([r[name][c] for r in all_results]) * (1 if c == "return" else 100)
             sd = x.std(ddof=1) if len(x) > 1 else 0.0
             cells.append(f"{x.mean():.2f} ± {sd:.2f}" if c == "return" else f"{x.mean():.0f} ± {sd:.0f}%")
-        lines.append("| " + " | ".join(cells) + " |")
-    text = "\n".join(lines)
-    text = f"mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each\n\n{text}"
+        rows.append(cells)
+    text = f"mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each\n\n{markdown_table(head, rows)}"
     print(f"\n{text}")
     os.makedirs(out_dir, exist_ok=True)
     open(os.path.join(out_dir, "summary.md"), "w").write(text + "\n")
