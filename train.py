@@ -96,6 +96,7 @@ class Config:
     n_sync: int = 2_000           # N_sync
     rollout_every: int = 100      # online: learner steps between rollout batches
     rollout_episodes: int = 8     # online: episodes per rollout batch
+    async_rollouts: bool = False  # online: collect rollouts in a separate worker process (RolloutWorker)
     n_demos: int = 200
     eval_episodes: int = 50
     # logging
@@ -117,7 +118,7 @@ PRESETS = {
     "airpods": dict(threads=1, horizon=10, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256,
                     batch_size=128, alpha=0.25, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500,
                     n_on=1000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100, eval_episodes=25,
-                    sarm_steps=1500),
+                    sarm_steps=1500, async_rollouts=True),
 }
 
 
@@ -405,6 +406,85 @@ class Logger:
 
 
 # ============================================================================ one training phase
+def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox):
+    """Worker process: roll out the latest synced policy forever, sending each batch of episodes back.
+    A None in the inbox stops it."""
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(Config(**cfg_dict), device="cpu")
+    spec, norm = ENVS[cfg.env], Normalizer(**norm_dict)
+    actor = VelocityField(DiTConfig(**state["dit"])).eval()
+    gen, n = torch.Generator().manual_seed(seed0), 0
+    while True:
+        while not inbox.empty() or state is None:
+            state = inbox.get()
+            if state is None:
+                return
+        actor.load_state_dict(state["weights"])
+        eps = rollout(spec, make_policy(actor, norm, cfg, gen), [seed0 + n + i for i in range(cfg.rollout_episodes)])
+        n += len(eps)
+        outbox.put(eps)
+
+
+class RolloutWorker:
+    """Asynchronous rollout collection (Algorithm alg:main, online phase): a separate process holds the
+    deployed policy and appends episodes; ``sync`` sends it new weights; a worker that dies is restarted
+    (up to max_restarts times, each reported) and never silently lost."""
+
+    def __init__(self, cfg, norm, actor, seed0, max_restarts=3):
+        import multiprocessing as mp
+        self.ctx, self.cfg, self.norm, self.seed0 = mp.get_context("spawn"), cfg, norm, seed0
+        self.restarts, self.max_restarts, self.received = 0, max_restarts, 0
+        self.state = self._state(actor)
+        self._start()
+
+    @staticmethod
+    def _state(actor):
+        return {"dit": dataclasses.asdict(actor.cfg), "weights": {k: v.detach().cpu() for k, v in actor.state_dict().items()}}
+
+    def _start(self):
+        self.inbox, self.outbox = self.ctx.Queue(), self.ctx.Queue()
+        seed0 = self.seed0 + 100_000 * self.restarts + self.received
+        self.proc = self.ctx.Process(target=_rollout_worker, daemon=True,
+                                     args=(dataclasses.asdict(self.cfg), dataclasses.asdict(self.norm), self.state,
+                                           seed0, self.inbox, self.outbox))
+        self.proc.start()
+
+    def ensure_alive(self):
+        if self.proc.is_alive():
+            return
+        if self.restarts >= self.max_restarts:
+            raise RuntimeError(f"rollout worker died {self.restarts + 1} times (exit code {self.proc.exitcode}); stopping")
+        self.restarts += 1
+        print(f"\n[online] rollout worker died (exit code {self.proc.exitcode}); restart {self.restarts}/{self.max_restarts}")
+        self._start()
+
+    def sync(self, actor):
+        self.state = self._state(actor)
+        self.inbox.put(self.state)
+
+    def poll(self, block=False, timeout=600):
+        """Episodes sent since the last poll; with block, wait for at least one batch."""
+        import queue
+        out, t0 = [], time.time()
+        while True:
+            try:
+                out += self.outbox.get(timeout=1.0) if block and not out else self.outbox.get_nowait()
+            except queue.Empty:
+                self.ensure_alive()
+                if out or not block:
+                    break
+                if time.time() - t0 > timeout:
+                    raise RuntimeError(f"rollout worker sent nothing in {timeout} s")
+        self.received += len(out)
+        return out
+
+    def stop(self):
+        self.inbox.put(None)
+        self.proc.join(timeout=10)
+        if self.proc.is_alive():
+            self.proc.terminate()
+
+
 def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
     """Offline phase (online=False: batches from D_off) or online phase (1:1 from D_off and D_on, rollouts
     of the deployed policy every rollout_every steps, sync every N_sync)."""
@@ -423,47 +503,59 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         if st.get("done"):
             return ag, on_buf
     pol_gen = torch.Generator().manual_seed(cfg.seed * 31 + 1)
+    seed0 = 5_000_000 + 10_000 * cfg.seed
+    worker = RolloutWorker(cfg, norm, deployed, seed0 + n_eps) if online and cfg.async_rollouts else None
     t0, diag_cos = time.time(), []
-    for k in range(k0 + 1, n_steps + 1):
-        if online and (on_buf is None or (k - 1) % cfg.rollout_every == 0):       # D_on <- rollouts
-            seeds = [5_000_000 + 10_000 * cfg.seed + n_eps + i for i in range(cfg.rollout_episodes)]
-            eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen), seeds)
-            n_eps += len(eps)
-            bad = [sd for sd, e in zip(seeds, eps) if e["unstable"]]
-            if bad:                                        # unstable simulation: reported and discarded
-                print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s), seeds {bad}")
-                eps = [e for e in eps if not e["unstable"]]
+    try:
+        for k in range(k0 + 1, n_steps + 1):
+            eps = []
+            if worker is not None:                                                      # D_on <- worker's rollouts
+                eps = worker.poll(block=on_buf is None)
+            elif online and (on_buf is None or (k - 1) % cfg.rollout_every == 0):       # D_on <- rollouts, in-process
+                eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen),
+                              [seed0 + n_eps + i for i in range(cfg.rollout_episodes)])
             if eps:
-                ch = chunk_episodes(eps, cfg.horizon)
-                r = label_rewards(ch, sarm, sarm_rcfg(cfg), cfg.oracle_reward)
-                on_buf = cat_buffers(on_buf, to_tensors(ch, r, norm, cfg.device))
-        if online and on_buf is not None:                                           # 1:1 mini-batch
-            b = cat_buffers(sample(off_buf, cfg.batch_size // 2, gen), sample(on_buf, cfg.batch_size - cfg.batch_size // 2, gen))
-        else:
-            b = sample(off_buf, cfg.batch_size, gen)
-        ag.actor.train()
-        m = update(ag, b, cfg, k + (cfg.n_off if online else 0), diagnostics=k % cfg.log_every == 0 or k == n_steps)
-        if online and k % cfg.n_sync == 0:                                          # sync pi_theta to deployment
-            deployed.load_state_dict(ag.actor.state_dict())
-        if cfg.env == "toy" and ag.method != "bc" and k % cfg.diag_every == 0:
-            n = min(64, cfg.batch_size)
-            c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
-                                        cfg.ode_steps, flowdpg_cfg(cfg))
-            m["diag/cos_flowdpg_bptt"] = c
-            diag_cos.append(c)
-        if k % cfg.log_every == 0 or k == n_steps:
-            m["time/elapsed_s"] = time.time() - t0
-            logger.log(phase, k, m)
-            cs = f" cos(FlowDPG,BPTT) {np.mean(diag_cos[-5:]):+.2f}" if diag_cos else ""
-            qs = f" q_loss {m['critic/q_loss']:.3f}" if "critic/q_loss" in m else ""
-            print(f"\r[{phase}] step {k}/{n_steps} actor {m['actor/loss']:.3f}{qs} lam {m['actor/lambda']:.2f}"
-                  f" proj {m['actor/proj_err']:.3f}{cs}" + (f" D_on {len(on_buf['s'])}" if online else ""),
-                  end="\n" if k == n_steps else "", flush=True)
-        if k % cfg.ckpt_every == 0 or k == n_steps:
-            extra = {"gen": gen.get_state(), "on_buf": on_buf, "n_eps": n_eps, "done": k == n_steps}
-            if online:
-                extra["deployed"] = deployed.state_dict()
-            save_ckpt(path, ag, phase, k, extra)
+                n_eps += len(eps)
+                bad = [i for i, e in enumerate(eps) if e["unstable"]]
+                if bad:                                        # unstable simulation: reported and discarded
+                    print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s) of {len(eps)}")
+                    eps = [e for e in eps if not e["unstable"]]
+                if eps:
+                    ch = chunk_episodes(eps, cfg.horizon)
+                    r = label_rewards(ch, sarm, sarm_rcfg(cfg), cfg.oracle_reward)
+                    on_buf = cat_buffers(on_buf, to_tensors(ch, r, norm, cfg.device))
+            if online and on_buf is not None:                                           # 1:1 mini-batch
+                b = cat_buffers(sample(off_buf, cfg.batch_size // 2, gen), sample(on_buf, cfg.batch_size - cfg.batch_size // 2, gen))
+            else:
+                b = sample(off_buf, cfg.batch_size, gen)
+            ag.actor.train()
+            m = update(ag, b, cfg, k + (cfg.n_off if online else 0), diagnostics=k % cfg.log_every == 0 or k == n_steps)
+            if online and k % cfg.n_sync == 0:                                          # sync pi_theta to deployment
+                deployed.load_state_dict(ag.actor.state_dict())
+                if worker is not None:
+                    worker.sync(deployed)
+            if cfg.env == "toy" and ag.method != "bc" and k % cfg.diag_every == 0:
+                n = min(64, cfg.batch_size)
+                c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
+                                            cfg.ode_steps, flowdpg_cfg(cfg))
+                m["diag/cos_flowdpg_bptt"] = c
+                diag_cos.append(c)
+            if k % cfg.log_every == 0 or k == n_steps:
+                m["time/elapsed_s"] = time.time() - t0
+                logger.log(phase, k, m)
+                cs = f" cos(FlowDPG,BPTT) {np.mean(diag_cos[-5:]):+.2f}" if diag_cos else ""
+                qs = f" q_loss {m['critic/q_loss']:.3f}" if "critic/q_loss" in m else ""
+                print(f"\r[{phase}] step {k}/{n_steps} actor {m['actor/loss']:.3f}{qs} lam {m['actor/lambda']:.2f}"
+                      f" proj {m['actor/proj_err']:.3f}{cs}" + (f" D_on {len(on_buf['s'])}" if online else ""),
+                      end="\n" if k == n_steps else "", flush=True)
+            if k % cfg.ckpt_every == 0 or k == n_steps:
+                extra = {"gen": gen.get_state(), "on_buf": on_buf, "n_eps": n_eps, "done": k == n_steps}
+                if online:
+                    extra["deployed"] = deployed.state_dict()
+                save_ckpt(path, ag, phase, k, extra)
+    finally:
+        if worker is not None:
+            worker.stop()
     return ag, on_buf
 
 
@@ -691,6 +783,8 @@ def parse_args(argv=None):
     p.add_argument("--no-cons", action="store_true", help="ablation: drop Eq. (cons)")
     p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
     p.add_argument("--oracle-reward", action="store_true", help="use the env's privileged stage/progress, not SARM")
+    p.add_argument("--async-rollouts", action="store_true", default=None,
+                   help="online rollouts in a separate worker process (default for airpods; not reproducible bit for bit)")
     a = p.parse_args(argv)
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
                  resume=a.resume,

@@ -115,3 +115,28 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
     assert os.path.exists(tmp_path / "data" / "airpods_demos_n3.npz")
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
+
+
+def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
+    cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "2"])
+    demos = train.ENVS["toy"]["demos"](4, 0, "data")
+    norm = train.Normalizer.fit(demos)
+    ag = train.make_agent(cfg, 5, 2, "flowdpg")
+    w = train.RolloutWorker(cfg, norm, ag.actor, seed0=123)
+    try:
+        eps = w.poll(block=True, timeout=120)
+        assert len(eps) >= 2 and all(e["actions"].shape[1] == 2 for e in eps)
+        w.proc.kill()
+        w.proc.join()
+        more = w.poll(block=True, timeout=120)             # restarted, and delivering again
+        assert w.restarts == 1 and w.proc.is_alive() and len(more) >= 2
+        assert "rollout worker died" in capsys.readouterr().out
+    finally:
+        w.stop()
+
+
+def test_online_phase_with_async_worker(tmp_path):
+    res = train.main(TINY + ["--async-rollouts", "--run-dir", str(tmp_path / "run")])
+    rows = read_metrics(str(tmp_path / "run"))
+    assert "FlowDPG (+online)" in res
+    assert [r["step"] for r in rows if r["phase"] == "flowdpg_online"][-1] == 10
