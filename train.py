@@ -360,10 +360,12 @@ def rollout(spec, policy, seeds):
 
 
 def evaluate(spec, policy, n, seed):
+    """The paper's protocol (Sec. 4): per-stage success (stage reached, retries allowed), Avg (unweighted mean
+    over stages), Overall (end-to-end success), and the mean env return, over n fresh seeded episodes."""
     eps = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)])
     flags = np.array([e["flags"] for e in eps], float)
     res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
-    res.update({"success": float(np.mean([e["success"] for e in eps])),
+    res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in eps])),
                 "return": float(np.mean([e["return"] for e in eps]))})
     return res, eps
 
@@ -636,6 +638,55 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
     plt.close(fig)
 
 
+def plot_stage_coverage(rollouts, stage_names, out):
+    """Cumulative stage coverage (as Fig. q4_stage_coverage): share of evaluation episodes reaching each stage."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(1.2 * len(stage_names) + 3, 3.5))
+    for name, eps in rollouts.items():
+        cov = 100 * np.array([e["flags"] for e in eps], float).mean(0)
+        ax.plot(range(len(stage_names)), cov, "o-", label=name)
+    ax.set_xticks(range(len(stage_names)), [n.replace("_", " ") for n in stage_names], fontsize=8)
+    ax.set_ylabel("episodes reaching stage (%)")
+    ax.set_ylim(-3, 103)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
+    """Along one evaluation rollout (as App. C, fig:sarm_value): SARM's stage z(o_t) and progress phi(o_t),
+    and the learned V_psi(s_t) and min_i Q_phi_i(s_t, a_{t:t+H}) with the chunk the policy executed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    obs = torch.as_tensor(ep["obs"][:-1], dtype=torch.float32)
+    z, phi = sarm.predict(obs)
+    L = len(ep["actions"])
+    idx = np.minimum(np.arange(L)[:, None] + np.arange(horizon)[None], L - 1)
+    dev = head.v[0].weight.device
+    s = torch.as_tensor(norm.obs(ep["obs"][:-1]), dtype=torch.float32, device=dev)
+    a = torch.as_tensor(norm.act(ep["actions"][idx]), dtype=torch.float32, device=dev)
+    with torch.no_grad():
+        v, q = head.value(s).cpu().numpy(), head.q_min(s, a).cpu().numpy()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    a1.plot(phi.numpy(), label="progress phi(o_t)")
+    a1b = a1.twinx()
+    a1b.step(range(L), z.numpy(), where="post", color="tab:olive", label="stage z(o_t)")
+    a1b.plot(range(L + 1), ep["stage"], ":", color="k", lw=0.8, label="true stage")
+    a1.set_ylabel("progress"); a1b.set_ylabel("stage")
+    a1.legend(loc="upper left", fontsize=8); a1b.legend(loc="lower right", fontsize=8)
+    a2.plot(v, label="V_psi(s_t)")
+    a2.plot(q, label="min_i Q_phi_i(s_t, a_t)")
+    a2.set_xlabel("env step"); a2.legend(fontsize=8)
+    a1.set_title(f"{name}: one evaluation rollout (success {ep['success']})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 # ============================================================================ the whole run
 def run_one(cfg):
     """Data -> SARM -> methods (offline, online) -> evaluation table.  Returns {row name: eval results}."""
@@ -708,8 +759,12 @@ def run_one(cfg):
 
     write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
     plot_curves(os.path.join(run, "metrics.jsonl"), os.path.join(run, "curves.png"))
-    if cfg.env == "toy":
-        critic_of = next((m for m in agents if m != "bc"), None)       # BC trains no critic
+    plot_stage_coverage(rollouts, spec["stage_names"], os.path.join(run, "stage_coverage.png"))
+    last, critic_of = list(rollouts)[-1], next((m for m in agents if m != "bc"), None)
+    if critic_of:
+        plot_rollout_values(rollouts[last][0], sarm, agents[critic_of].head, norm, cfg.horizon, last,
+                            os.path.join(run, "rollout_values.png"))
+    if cfg.env == "toy":                                            # BC trains no critic
         plot_toy_rollouts(rollouts, policies, agents[critic_of or "bc"].head, norm,
                           os.path.join(run, "toy_rollouts.png"),
                           f"V_psi(s), key held ({names[critic_of]} critic)" if critic_of else "V_psi untrained (BC only)")
@@ -718,7 +773,7 @@ def run_one(cfg):
 
 
 def table_columns(spec):
-    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "return"]
+    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["avg", "success", "return"]
     return cols, ["method"] + [c.replace("stage/", "") for c in cols]
 
 

@@ -27,9 +27,11 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     results = train.main(TINY + ["--run-dir", run])
     assert list(results) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
     for r in results.values():
-        assert set(r) == {"stage/key", "stage/gate", "stage/goal", "success", "return"}
+        assert set(r) == {"stage/key", "stage/gate", "stage/goal", "avg", "success", "return"}
+        assert r["avg"] == pytest.approx((r["stage/key"] + r["stage/gate"] + r["stage/goal"]) / 3)
         assert 0.0 <= r["success"] <= r["stage/goal"] <= r["stage/key"] <= 1.0
     for f in ("config.json", "metrics.jsonl", "results.md", "results.csv", "results.json", "curves.png",
+              "stage_coverage.png", "rollout_values.png",
               "toy_rollouts.png", "ckpt_bc_offline.pt", "ckpt_flowdpg_offline.pt", "ckpt_flowdpg_online.pt",
               "policy_flowdpg_online.pt"):
         assert os.path.getsize(os.path.join(run, f)) > 0, f
