@@ -696,8 +696,9 @@ def run_one(cfg):
     cfg_path = os.path.join(run, "config.json")
     if cfg.resume and os.path.exists(cfg_path):
         saved = json.load(open(cfg_path))
-        diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                if k not in ("resume", "run_dir", "data_dir", "device") and saved.get(k) != v}
+        defaults = dataclasses.asdict(Config())          # a field newer than the saved run: its default
+        diff = {k: (saved.get(k, defaults[k]), v) for k, v in dataclasses.asdict(cfg).items()
+                if k not in ("resume", "run_dir", "data_dir", "device") and saved.get(k, defaults[k]) != v}
         if diff:
             raise ValueError(f"--resume with a config that differs from {cfg_path}: {diff}")
     elif os.path.exists(os.path.join(run, "metrics.jsonl")) and not cfg.resume:
