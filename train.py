@@ -166,7 +166,8 @@ ENVS = {
     # Wired for the AirPods run (issue 4); its CPU preset is not tuned yet and online rollouts run in the
     # learner's process.
     "airpods": dict(make=lambda: airpods_env.AirPodsEnv(), demos=airpods_demos,
-                    stage_names=airpods_env.STAGE_NAMES, preset="airpods"),
+                    stage_names=airpods_env.STAGE_NAMES, preset="airpods",
+                    make_disturbed=lambda name: airpods_env.AirPodsEnv(disturbance=name)),
 }
 
 
@@ -349,6 +350,7 @@ def rollout(spec, policy, seeds):
                 e["progress"].append(progress_of(info, spec)); e["return"] += r; e["flags"] = reached_of(info)
                 if term or trunc:
                     e["success"], e["unstable"] = info["success"], bool(info.get("unstable", False))
+                    e["disturbed"] = bool(info.get("disturbance_fired", False))
                     break
             else:
                 still.append(i)
@@ -367,7 +369,40 @@ def evaluate(spec, policy, n, seed):
     res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
     res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in eps])),
                 "return": float(np.mean([e["return"] for e in eps]))})
+    fired = [e["success"] for e in eps if e.get("disturbed")]
+    if fired:                                   # disturbance runs: recovery = success among disturbed episodes
+        res.update({"disturbance_fired": len(fired) / len(eps), "recovery": float(np.mean(fired))})
     return res, eps
+
+
+def eval_only(path, n_episodes, seed, disturbance=None):
+    """Evaluate a saved policy (policy_<phase>.pt) without training; writes eval_<phase>[_<disturbance>].*
+    next to it.  n_episodes None: the saved run's eval_episodes."""
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=False)
+        saved = Config(**{k: v for k, v in st["config"].items() if k in Config.__dataclass_fields__})
+        norm = Normalizer(**{k: np.asarray(v) for k, v in st["normalizer"].items()})
+    except FileNotFoundError:
+        raise
+    except Exception as e:
+        raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})")
+    cfg = dataclasses.replace(saved, device="cpu")
+    n_episodes = n_episodes or cfg.eval_episodes
+    actor = VelocityField(DiTConfig(horizon=cfg.horizon, action_dim=len(norm.act_low), state_dim=len(norm.obs_mean),
+                                    dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads))
+    actor.load_state_dict(st["actor"])
+    spec = ENVS[cfg.env]
+    if disturbance:
+        if "make_disturbed" not in spec:
+            raise ValueError(f"--disturbance needs an env with disturbances (airpods), not {cfg.env}")
+        spec = dict(spec, make=lambda: spec["make_disturbed"](disturbance))
+    res, _ = evaluate(spec, make_policy(actor.eval(), norm, cfg, torch.Generator().manual_seed(seed)), n_episodes, seed)
+    stem = "eval_" + os.path.basename(path)[len("policy_"):-len(".pt")] + (f"_{disturbance}" if disturbance else "")
+    name = stem[len("eval_"):]
+    write_table({name: res}, spec, os.path.dirname(path), f"{path}: {n_episodes} episodes, seed {seed}"
+                + (f", disturbance {disturbance} (fired in {100 * res.get('disturbance_fired', 0):.0f}%, "
+                   f"recovery {100 * res.get('recovery', float('nan')):.0f}%)" if disturbance else ""), stem)
+    return {name: res}
 
 
 # ============================================================================ checkpoints and logging
@@ -783,18 +818,18 @@ def markdown_table(head, rows):
                      ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def write_table(results, spec, run, caption):
+def write_table(results, spec, run, caption, stem="results"):
     cols, head = table_columns(spec)
     fmt = lambda c, v: f"{v:.2f}" if c == "return" else f"{100 * v:.0f}%"
     text = markdown_table(head, [[name] + [fmt(c, r[c]) for c in cols] for name, r in results.items()])
     print(f"\n{caption}\n{text}\n")
     if run:
-        open(os.path.join(run, "results.md"), "w").write(f"{caption}\n\n{text}\n")
-        with open(os.path.join(run, "results.csv"), "w", newline="") as f:
+        open(os.path.join(run, f"{stem}.md"), "w").write(f"{caption}\n\n{text}\n")
+        with open(os.path.join(run, f"{stem}.csv"), "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(head)
             w.writerows([[name] + [r[c] for c in cols] for name, r in results.items()])
-        json.dump(results, open(os.path.join(run, "results.json"), "w"), indent=2)
+        json.dump(results, open(os.path.join(run, f"{stem}.json"), "w"), indent=2)
 
 
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
@@ -831,6 +866,10 @@ def parse_args(argv=None):
     p.add_argument("--run-dir", default="")
     p.add_argument("--data-dir", default="data")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--eval-only", metavar="POLICY", default=None,
+                   help="evaluate a saved run folder's policy_<phase>.pt without training")
+    p.add_argument("--disturbance", choices=airpods_env.DISTURBANCES, default=None,
+                   help="with --eval-only on airpods: the disturbance family (Table q2_disturbance)")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
                  "horizon", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes", "sarm_steps"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
@@ -856,11 +895,16 @@ def parse_args(argv=None):
         p.error(f"--device {cfg.device} requested but CUDA is not available here")
     if cfg.horizon <= 0 or cfg.batch_size < 2 or cfg.dit_dim % cfg.dit_heads:
         p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
-    return cfg, a.seeds
+    if a.disturbance and not a.eval_only:
+        p.error("--disturbance is an evaluation option: use it with --eval-only POLICY")
+    return cfg, a
 
 
 def main(argv=None):
-    cfg, seeds = parse_args(argv)
+    cfg, a = parse_args(argv)
+    if a.eval_only:
+        return eval_only(a.eval_only, a.eval_episodes, cfg.seed, a.disturbance)
+    seeds = a.seeds
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
         all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]

@@ -46,6 +46,16 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     assert len({r["phase"] for r in rows}) == 4                                              # sarm + 3 phases
     with pytest.raises(ValueError, match="already holds a run"):
         train.main(TINY + ["--run-dir", run])                                                # nothing overwritten
+    # --eval-only: the saved policy, evaluated again without training, gives the same numbers
+    again = train.main(["--eval-only", os.path.join(run, "policy_flowdpg_online.pt")])
+    assert again["flowdpg_online"] == pytest.approx(results["FlowDPG (+online)"])
+    assert os.path.exists(os.path.join(run, "eval_flowdpg_online.md"))
+    bad = os.path.join(run, "corrupt.pt")
+    open(bad, "wb").write(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a saved policy"):
+        train.main(["--eval-only", bad])
+    with pytest.raises(ValueError, match="needs an env with disturbances"):
+        train.main(["--eval-only", os.path.join(run, "policy_bc_offline.pt"), "--disturbance", "regrasp"])
 
 
 def test_kill_and_resume_loses_nothing(tmp_path):
