@@ -4,6 +4,8 @@
     python train.py --env toy --seeds 0 1 2        # the same for 3 seeds, mean +- std (README numbers)
     python train.py --env toy --method bptt        # one method: bc | flowdpg | bptt | adjoint
     python train.py --env toy --resume             # continue an interrupted run in its run folder
+    python train.py --eval-only RUN/policy_flowdpg_online.pt   # evaluate a saved policy
+    python train.py --env airpods                  # the same pipeline on the MuJoCo task (preset untuned)
 
 Pipeline (Sec. 3.3):
   1. demonstrations D_off from the env's scripted demonstrator, chunked into (o_t, a_{t:t+H}, o_{t+H});
@@ -11,16 +13,18 @@ Pipeline (Sec. 3.3):
      used to label every chunk's reward with Eq. (chunkreward), offline data and online rollouts alike;
   3. offline phase: actor v_theta, twin critics and V trained together for N_off steps (``update``);
   4. online phase: rollouts of the deployed policy are appended to D_on, mini-batches are drawn 1:1 from
-     D_off and D_on, and the deployed policy is synced every N_sync steps.  (On the toy the rollouts are
-     collected in the learner's process between updates, from the deployed, possibly stale, policy.)
-  5. evaluation on fresh seeds: per-stage success, overall success, mean return.
+     D_off and D_on, and the deployed policy is synced every N_sync steps.  The rollouts come from the
+     learner's process between updates (default: reproducible under a seed) or, with --async-rollouts, from
+     a RolloutWorker process that runs alongside the learner;
+  5. evaluation on fresh seeds: per-stage success (stage reached, retries allowed), Avg, Overall, return.
 
 Methods: bc = lambda 0, no critic in the actor loss; flowdpg = Eqs. (project)-(cons); bptt / adjoint =
 vanilla DPG through the ODE (App. A), blended like FlowDPG: (1 - lam) L_BC + mu L_cons + lam L_DPG / mean|Q|
 (the TD3+BC normalisation, since raw -Q has no natural scale next to L_BC).
 
-A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, resumable), results.{md,csv,json}
-and plots (curves.png; for the toy also toy_rollouts.png).
+A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, resumable), the policies
+(policy_<phase>.pt), results.{md,csv,json} and plots (curves.png, stage_coverage.png, rollout_values.png; for
+the toy also toy_rollouts.png).
 """
 import argparse
 import copy
