@@ -882,8 +882,9 @@ def parse_args(argv=None):
     p.add_argument("--no-cons", action="store_true", help="ablation: drop Eq. (cons)")
     p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
     p.add_argument("--oracle-reward", action="store_true", help="use the env's privileged stage/progress, not SARM")
-    p.add_argument("--async-rollouts", action="store_true", default=None,
-                   help="online rollouts in a separate worker process (default for airpods; not reproducible bit for bit)")
+    p.add_argument("--async-rollouts", action=argparse.BooleanOptionalAction, default=None,
+                   help="online rollouts in a separate worker process (default on for airpods, off for the toy; "
+                        "async runs are not reproducible bit for bit)")
     a = p.parse_args(argv)
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
                  resume=a.resume,
