@@ -35,12 +35,12 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-import airpods_env  # noqa: F401  (before anything imports mujoco: it sets MUJOCO_GL=egl)
+import airpods_env  # before anything imports mujoco: it sets MUJOCO_GL=egl
 import toy_env
 from dit import DiTConfig, VelocityField, sample_actions
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
@@ -605,10 +605,16 @@ def sarm_rcfg(cfg):
 
 
 # ============================================================================ plots
-def plot_curves(metrics_path, out):
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (imported on first use: training needs no matplotlib)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_curves(metrics_path, out):
+    plt = pyplot()
     rows = [json.loads(l) for l in open(metrics_path) if l.strip()]
     keys = ["actor/loss", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err", "actor/q_disc",
             "diag/cos_flowdpg_bptt", "critic/v_mean"]
@@ -639,9 +645,7 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
     """Top: rollout paths of each method over the learned value landscape V_psi (key held, time 0.3).
     Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed states, as the paths
     p + STEP * cumsum(a) they would trace in free motion."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     xs = np.linspace(-0.97, 0.97, 80)
     X, Y = np.meshgrid(xs, xs)
     obs = np.stack([X.ravel(), Y.ravel(), X.ravel(), Y.ravel(), np.full(X.size, 0.3)], -1).astype(np.float32)
@@ -679,9 +683,7 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
 
 def plot_stage_coverage(rollouts, stage_names, out):
     """Cumulative stage coverage (as Fig. q4_stage_coverage): share of evaluation episodes reaching each stage."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(1.2 * len(stage_names) + 3, 3.5))
     for name, eps in rollouts.items():
         cov = 100 * np.array([e["flags"] for e in eps], float).mean(0)
@@ -698,9 +700,7 @@ def plot_stage_coverage(rollouts, stage_names, out):
 def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
     """Along one evaluation rollout (as App. C, fig:sarm_value): SARM's stage z(o_t) and progress phi(o_t),
     and the learned V_psi(s_t) and min_i Q_phi_i(s_t, a_{t:t+H}) with the chunk the policy executed."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     obs = torch.as_tensor(ep["obs"][:-1], dtype=torch.float32)
     z, phi = sarm.predict(obs)
     L = len(ep["actions"])
