@@ -167,6 +167,33 @@ PLACE_POS = (0.40, 0.22)
 PLACE_TOL = 0.03
 
 OBJECTS = ("case", "pod_R", "pod_L", "lid")
+
+
+@dataclass(frozen=True)
+class Task:
+    """Task difficulty: the pocket clearance, the grasp capture radius (times GRASP_RADIUS) and the reset
+    randomisation. TASKS["standard"] is the task of the module docstring (and every figure of AIRPODS_NOTES.md);
+    TASKS["easy"] is the variant the CPU training preset of train.py uses (see the README: with a CPU-sized
+    policy and budget, nothing reaches the 1.5 mm insertions of the standard task)."""
+    clearance: float = CLEARANCE        # m per side, pocket vs pod
+    grasp_radius_scale: float = 1.0
+    case_rand_xy: float = CASE_RAND_XY  # m, +- uniform
+    case_rand_yaw: float = CASE_RAND_YAW
+    pod_rand_xy: float = POD_RAND_XY
+    pod_rand_yaw: float = POD_RAND_YAW
+
+
+TASKS = {"standard": Task(),
+         "easy": Task(clearance=0.005, grasp_radius_scale=2.0, case_rand_xy=0.01, case_rand_yaw=0.12,
+                      pod_rand_xy=0.005, pod_rand_yaw=0.12)}
+
+
+def get_task(task) -> Task:
+    if isinstance(task, Task):
+        return task
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {tuple(TASKS)} or a Task, got {task!r}")
+    return TASKS[task]
 GRASP_RADIUS = {"case": 0.015, "pod_R": 0.012, "pod_L": 0.012, "lid": 0.012}
 GRASP_YAW_TOL = np.deg2rad(25.0)
 HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2, None: 0.0}
@@ -181,6 +208,10 @@ PANDA_RANGES = np.array([[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973]
 PANDA_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 HOME_PINCH = {"left": (0.40, 0.22, 0.25), "right": (0.40, -0.22, 0.25)}
 DISTURBANCES = ("regrasp", "reopen", "reinsert", "adapt_grasp")
+DISTURBANCE_LABELS = {"regrasp": "Re-grasp (object replaced in tray)",            # Table q2_disturbance's rows
+                      "reopen": "Re-open/close (case state inverted)",
+                      "reinsert": "Re-insert (pod dislodged)",
+                      "adapt_grasp": "Adapt grasp (tray reshuffled mid-execution)"}
 STAGE_NAMES = ("grasp_case", "open_case", "grasp_R_pod", "insert_R_pod",
                "grasp_L_pod", "insert_L_pod", "close_case", "place_case")
 
@@ -309,9 +340,9 @@ def _arm_xml(p: str, base, rgba: str) -> str:
   </body>"""
 
 
-def _case_xml() -> str:
+def _case_xml(clearance: float = CLEARANCE) -> str:
     X, Y, H, F = CASE_X, CASE_Y, CASE_H, CASE_FLOOR
-    px, py = POCKET_HALF
+    px, py = POD_HALF[0] + clearance, POD_HALF[1] + clearance
     wz, wh = (H + F) / 2, (H - F) / 2
     g = 'rgba="0.93 0.93 0.95 1" mass="0.008" class="obj"'
     walls = [f'<geom type="box" size="{_f(X, Y, F / 2)}" pos="{_f(0, 0, F / 2)}" {g}/>',
@@ -361,7 +392,7 @@ def _look_at(pos, target):
     return _f(*x, *y)
 
 
-def build_mjcf() -> str:
+def build_mjcf(clearance: float = CLEARANCE) -> str:
     """The whole scene as an MJCF string (table, tray, target pad, case with pockets and lid, pods, two arms,
     grasp equalities, cameras)."""
     eqs = []
@@ -405,7 +436,7 @@ def build_mjcf() -> str:
           contype="0" conaffinity="0"/>
     {_arm_xml('left_', ARM_BASE['left'], '0.35 0.35 0.4 1')}
     {_arm_xml('right_', ARM_BASE['right'], '0.35 0.35 0.4 1')}
-    {_case_xml()}
+    {_case_xml(clearance)}
     {_pod_xml('R')}
     {_pod_xml('L')}
   </worldbody>
@@ -461,17 +492,17 @@ def pod_in_case(d: mujoco.MjData, ids: _Ids, side: str) -> np.ndarray:
     return rel - np.array([SLOT_X[side], 0.0, CASE_FLOOR + POD_HALF[2]])
 
 
-def pod_seated(d: mujoco.MjData, ids: _Ids, side: str) -> bool:
+def pod_seated(d: mujoco.MjData, ids: _Ids, side: str, clearance: float = CLEARANCE) -> bool:
     """Pod inside its pocket: laterally within the clearance (+1 mm), bottom within 6 mm of the pocket floor,
     and parallel to the case (< 10 deg)."""
     e = pod_in_case(d, ids, side)
     zc = d.xmat[ids.body["case"]].reshape(3, 3)[:, 2]
     zp = d.xmat[ids.body[f"pod_{side}"]].reshape(3, 3)[:, 2]
-    return bool(abs(e[0]) < CLEARANCE + 0.001 and abs(e[1]) < CLEARANCE + 0.001 and -0.002 < e[2] < 0.006
+    return bool(abs(e[0]) < clearance + 0.001 and abs(e[1]) < clearance + 0.001 and -0.002 < e[2] < 0.006
                 and float(zc @ zp) > _COS10)
 
 
-def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids) -> StageInfo:
+def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids, clearance: float = CLEARANCE) -> StageInfo:
     """Privileged stage detector: reads only sim state (poses, lid angle, active grasp equalities).
     Call after mj_forward / mj_step (uses d.xpos, d.xmat)."""
     lid = float(d.qpos[ids.lid_qadr])
@@ -479,7 +510,7 @@ def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids) -> StageInfo:
     case_held = held_by(d, ids, "case") is not None
     lid_open, lid_closed = lid > LID_OPEN_THRESH, lid < LID_CLOSED_THRESH
     r_held, l_held = held_by(d, ids, "pod_R") is not None, held_by(d, ids, "pod_L") is not None
-    r_in, l_in = pod_seated(d, ids, "R"), pod_seated(d, ids, "L")
+    r_in, l_in = pod_seated(d, ids, "R", clearance), pod_seated(d, ids, "L", clearance)
     upright = float(d.xmat[cb][8]) > _COS10
     placed = (not case_held and upright and float(d.xpos[cb][2]) < 0.004
               and float(np.hypot(*(d.xpos[cb][:2] - np.array(PLACE_POS)))) < PLACE_TOL)
@@ -508,7 +539,7 @@ class AirPodsEnv:
     metadata = {"render_fps": CONTROL_HZ}
 
     def __init__(self, obs_mode: str = "state", image_size: int = 96, max_steps: int = MAX_STEPS,
-                 disturbance: str | None = None, render_size: tuple[int, int] = (480, 640)):
+                 disturbance: str | None = None, render_size: tuple[int, int] = (480, 640), task="standard"):
         if obs_mode not in ("state", "pixels"):
             raise ValueError(f"obs_mode must be 'state' or 'pixels', got {obs_mode!r}")
         if disturbance is not None and disturbance not in DISTURBANCES:
@@ -516,8 +547,8 @@ class AirPodsEnv:
         if int(max_steps) <= 0:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
         self.obs_mode, self.image_size, self.max_steps = obs_mode, int(image_size), int(max_steps)
-        self.disturbance, self.render_size = disturbance, tuple(render_size)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf())
+        self.disturbance, self.render_size, self.task = disturbance, tuple(render_size), get_task(task)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.task.clearance))
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
         self.ids = _Ids(self.model)
@@ -627,7 +658,7 @@ class AirPodsEnv:
         return cp + Rc @ np.array([SLOT_X[side], 0.0, CASE_FLOOR + POD_HALF[2]]), mat_yaw(Rc)
 
     def stage_info(self) -> StageInfo:
-        return detect_stage(self.model, self.data, self.ids)
+        return detect_stage(self.model, self.data, self.ids, self.task.clearance)
 
     # ---------------- scene editing (reset, disturbances, tests) ----------------
     def set_object_pose(self, name: str, pos, quat=None, yaw: float | None = None):
@@ -682,7 +713,7 @@ class AirPodsEnv:
                           ("lid", "lid_tab")):
             if held_by(d, ids, obj) is not None:
                 continue
-            if np.linalg.norm(d.site_xpos[ids.site[site]] - pinch) > GRASP_RADIUS[obj]:
+            if np.linalg.norm(d.site_xpos[ids.site[site]] - pinch) > GRASP_RADIUS[obj] * self.task.grasp_radius_scale:
                 continue
             if obj != "lid":
                 Ro = d.xmat[ids.body[obj]].reshape(3, 3)
@@ -706,8 +737,9 @@ class AirPodsEnv:
             d.qpos[ids.finger_qadr[i]] = FINGER_OPEN
             d.ctrl[ids.finger_act[i]] = FINGER_OPEN
         d.eq_active[:] = 0
-        cx, cy = np.array(CASE_INIT) + rng.uniform(-CASE_RAND_XY, CASE_RAND_XY, 2)
-        self.set_object_pose("case", (cx, cy, 0.0), yaw=rng.uniform(-CASE_RAND_YAW, CASE_RAND_YAW))
+        tk = self.task
+        cx, cy = np.array(CASE_INIT) + rng.uniform(-tk.case_rand_xy, tk.case_rand_xy, 2)
+        self.set_object_pose("case", (cx, cy, 0.0), yaw=rng.uniform(-tk.case_rand_yaw, tk.case_rand_yaw))
         self.set_lid(0.0)
         for side in ("R", "L"):
             self._place_pod_in_tray(side, side, rng)
@@ -730,10 +762,11 @@ class AirPodsEnv:
         return self._obs(), self._info(si, False)
 
     def _place_pod_in_tray(self, side: str, spot: str, rng: np.random.Generator):
-        x = TRAY_POS[0] + rng.uniform(-POD_RAND_XY, POD_RAND_XY)
-        y = TRAY_POS[1] + POD_TRAY_DY[spot] + rng.uniform(-POD_RAND_XY, POD_RAND_XY)
+        tk = self.task
+        x = TRAY_POS[0] + rng.uniform(-tk.pod_rand_xy, tk.pod_rand_xy)
+        y = TRAY_POS[1] + POD_TRAY_DY[spot] + rng.uniform(-tk.pod_rand_xy, tk.pod_rand_xy)
         self.set_object_pose(f"pod_{side}", (x, y, TRAY_TOP + POD_HALF[2] + 0.0005),
-                             yaw=rng.uniform(-POD_RAND_YAW, POD_RAND_YAW))
+                             yaw=rng.uniform(-tk.pod_rand_yaw, tk.pod_rand_yaw))
 
     def check_action(self, action) -> tuple[np.ndarray, bool]:
         """Validate an action: ValueError on wrong shape / non-finite; clip to [-1, 1] (returns clipped flag)."""
@@ -1054,7 +1087,7 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
                 yield from set_grip(arm, -1.0, 4)
                 pu = cur(arm)[0]
                 yield from move(arm, lambda: (pu + np.array([0, 0, 0.06]), env._yaw_cmd[arm]), tol=0.01, max_steps=12)
-                return pod_seated(env.data, env.ids, side)
+                return pod_seated(env.data, env.ids, side, env.task.clearance)
             yield from move(arm, lambda: tgt(rim + 0.02), speed=0.5, tol=0.004, max_steps=15)  # back off, re-aim
         return False
 
@@ -1067,13 +1100,13 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
     # ---- stages 3-6: right arm grasps and inserts R then L pod
     for side in ("R", "L"):
         for _ in range(noise.max_retries + 1):
-            if pod_seated(env.data, env.ids, side):
+            if pod_seated(env.data, env.ids, side, env.task.clearance):
                 break
             if env.held(R) != f"pod_{side}":
                 if not (yield from grasp(R, f"pod_{side}", f"pod_{side}_grasp", 0.17)):
                     continue
             yield from insert(R, side)
-        if not pod_seated(env.data, env.ids, side):
+        if not pod_seated(env.data, env.ids, side, env.task.clearance):
             return
     # ---- stage 7: right arm closes the lid
     if not (yield from operate_lid(R, 0.0, lambda: env.lid_angle() < LID_CLOSED_THRESH)):
@@ -1141,23 +1174,24 @@ _EP_KEYS = {"episode_seeds": np.int64, "episode_lengths": np.int32, "episode_suc
             "episode_max_stage": np.int8}
 
 
-def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int) -> dict:
+def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int, task: Task = Task()) -> dict:
     return {"format": DATASET_FORMAT, "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "obs_layout": OBS_LAYOUT,
             "action_layout": "per arm [left, right]: dx, dy, dz, dyaw, gripper(>0 close)",
             "dpos_scale_m": DPOS_SCALE, "dyaw_scale_rad": DYAW_SCALE, "control_hz": CONTROL_HZ,
-            "substeps": SUBSTEPS, "physics_dt": PHYSICS_DT, "max_steps": MAX_STEPS, "clearance_m": CLEARANCE,
+            "substeps": SUBSTEPS, "physics_dt": PHYSICS_DT, "max_steps": MAX_STEPS, "clearance_m": task.clearance,
+            "task": dataclasses.asdict(task),
             "stage_names": list(STAGE_NAMES), "noise": dataclasses.asdict(noise), "n_episodes": n_episodes,
             "seed0": seed0, "mujoco_version": mujoco.__version__}
 
 
 def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoNoise | None = None,
-                     verbose: bool = True) -> dict:
+                     verbose: bool = True, task="standard") -> dict:
     """Roll out `episodes` scripted demonstrations (seeds seed0 .. seed0+episodes-1) and write `out` (.npz)
     plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success)."""
     noise = DemoNoise() if noise is None else noise
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
-    env = AirPodsEnv()
+    env = AirPodsEnv(task=task)
     cols = {k: [] for k in _STEP_KEYS}
     eps = {k: [] for k in _EP_KEYS}
     t0 = time.time()
@@ -1189,7 +1223,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
     arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in eps.items()})
-    meta = dataset_metadata(noise, episodes, seed0)
+    meta = dataset_metadata(noise, episodes, seed0, env.task)
     meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
                 generation_seconds=round(time.time() - t0, 1))
     arrays["meta_json"] = np.array(json.dumps(meta))
@@ -1273,10 +1307,11 @@ def replay_episode(data: dict, episode: int, env: AirPodsEnv | None = None, fram
 # ----------------------------------------------------------------------------------------------------
 # Demo table, media, CLI
 # ----------------------------------------------------------------------------------------------------
-def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, verbose: bool = True) -> dict:
+def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, verbose: bool = True,
+               task="standard") -> dict:
     """Per-stage success of the scripted demonstrator: fraction of episodes that reached stage k (with retries)."""
     noises = noises or {"default": DemoNoise(), "off": DemoNoise.off()}
-    env = AirPodsEnv()
+    env = AirPodsEnv(task=task)
     out = {}
     for name, noise in noises.items():
         reached, steps, att, t0 = [], [], [], time.time()
@@ -1378,42 +1413,72 @@ def format_demo_table(tab: dict) -> str:
     return "\n".join(lines)
 
 
+class FrameRecorder:
+    """frame_cb for run_demo / replay_actions: every `every`-th step, one tile (front | left wrist over right
+    wrist) with the time and stage written on it. save(out) writes an animated GIF (if out ends in .gif) and
+    always a 12-frame contact-sheet PNG next to it."""
+
+    def __init__(self, every: int = 2, size=(240, 320), label: str = ""):
+        self.every, self.size, self.label, self.frames, self.step = every, tuple(size), label, [], 0
+
+    def __call__(self, env: "AirPodsEnv", info: dict):
+        from PIL import Image, ImageDraw
+
+        if self.step % self.every == 0 or info["success"] or info.get("unstable"):
+            h, w = self.size
+            f = env.render_camera("front", h, w)
+            wl = env.render_camera("left_wrist", h // 2, w // 2)
+            wr = env.render_camera("right_wrist", h // 2, w // 2)
+            im = Image.fromarray(np.concatenate([f, np.concatenate([wl, wr], 0)], 1))
+            ImageDraw.Draw(im).text((4, 4), f"{self.label}t={info['t'] / CONTROL_HZ:4.1f}s stage {info['stage']}/8",
+                                    fill=(255, 255, 0))
+            self.frames.append(im)
+        self.step += 1
+
+    def save(self, out: str) -> dict:
+        from PIL import Image
+
+        if not self.frames:
+            raise ValueError("FrameRecorder.save: no frames were recorded")
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        gif = out if out.lower().endswith(".gif") else None
+        if gif:
+            self.frames[0].save(out, save_all=True, append_images=self.frames[1:],
+                                duration=int(1000 * self.every / CONTROL_HZ), loop=0)
+        idx = np.linspace(0, len(self.frames) - 1, 12).round().astype(int)
+        w, h = self.frames[0].size
+        sheet = Image.new("RGB", (4 * w, 3 * h))
+        for k, i in enumerate(idx):
+            sheet.paste(self.frames[i], ((k % 4) * w, (k // 4) * h))
+        sheet_path = os.path.splitext(out)[0] + "_sheet.png"
+        sheet.save(sheet_path)
+        return {"frames": len(self.frames), "gif": gif, "sheet": sheet_path}
+
+
 def make_media(out: str, seed: int = 0, noise: DemoNoise | None = None, every: int = 2, size=(240, 320)) -> dict:
     """Render one full scripted demonstration: an animated GIF (front | left wrist | right wrist) when `out`
     ends in .gif, and always a contact-sheet PNG next to it (out with _sheet.png)."""
-    from PIL import Image, ImageDraw
-
-    env = AirPodsEnv(render_size=size)
-    frames = []
-    step = [0]
-
-    def cb(e, info):
-        if step[0] % every == 0 or info["success"]:
-            h, w = size
-            f = e.render("front")
-            wl = e.render_camera("left_wrist", h // 2, w // 2)
-            wr = e.render_camera("right_wrist", h // 2, w // 2)
-            tile = np.concatenate([f, np.concatenate([wl, wr], 0)], 1)
-            im = Image.fromarray(tile)
-            ImageDraw.Draw(im).text((4, 4), f"t={info['t'] / CONTROL_HZ:4.1f}s stage {info['stage']}/8", fill=(255, 255, 0))
-            frames.append(im)
-        step[0] += 1
-
-    r = run_demo(env, seed, noise, record=False, frame_cb=cb)
+    env = AirPodsEnv()
+    rec = FrameRecorder(every, size)
+    r = run_demo(env, seed, noise, record=False, frame_cb=rec)
     env.close()
-    base = os.path.splitext(out)[0]
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    if out.lower().endswith(".gif"):
-        frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 * every / CONTROL_HZ), loop=0)
-    idx = np.linspace(0, len(frames) - 1, 12).round().astype(int)
-    w, h = frames[0].size
-    sheet = Image.new("RGB", (4 * w, 3 * h))
-    for k, i in enumerate(idx):
-        sheet.paste(frames[i], ((k % 4) * w, (k // 4) * h))
-    sheet_path = base + "_sheet.png"
-    sheet.save(sheet_path)
-    return {"frames": len(frames), "success": r["success"], "max_stage": r["max_stage"], "steps": r["steps"],
-            "gif": out if out.lower().endswith(".gif") else None, "sheet": sheet_path}
+    return {**rec.save(out), "success": r["success"], "max_stage": r["max_stage"], "steps": r["steps"]}
+
+
+def replay_actions(seed: int, actions, frame_cb=None, disturbance: str | None = None, task="standard") -> dict:
+    """Re-simulate a policy rollout from its reset seed and the actions it executed (the sim is deterministic),
+    calling frame_cb(env, info) after every step; used to render a trained policy's rollout after the fact.
+    Returns the final info."""
+    env = AirPodsEnv(disturbance=disturbance, task=task)
+    obs, info = env.reset(seed=int(seed))
+    for a in np.asarray(actions, np.float32):
+        obs, _, term, trunc, info = env.step(a)
+        if frame_cb:
+            frame_cb(env, info)
+        if term or trunc:
+            break
+    env.close()
+    return info
 
 
 def bc_check(data_path: str, eval_seeds: int = 20, seed0: int = 5000, train_steps: int = 15000,
@@ -1484,9 +1549,11 @@ def main(argv=None):
     g.add_argument("--out", default="data/airpods_demos.npz")
     g.add_argument("--seed0", type=int, default=0)
     g.add_argument("--noise", choices=["default", "off"], default="default")
+    g.add_argument("--task", choices=list(TASKS), default="standard", help="difficulty (Task)")
     t = sub.add_parser("demo-table", help="per-stage success of the scripted demonstrator")
     t.add_argument("--seeds", type=int, default=50)
     t.add_argument("--seed0", type=int, default=1000)
+    t.add_argument("--task", choices=list(TASKS), default="standard", help="difficulty (Task)")
     me = sub.add_parser("media", help="GIF + contact sheet of one full demonstration")
     me.add_argument("--out", default="demo.gif")
     me.add_argument("--seed", type=int, default=0)
@@ -1504,11 +1571,11 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.cmd == "generate":
         t0 = time.time()
-        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a))
+        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a), task=a.task)
         print(f"wrote {a.out}: {meta['n_steps']} steps, {a.episodes} episodes, success {meta['success_rate']:.0%}, "
               f"{time.time() - t0:.1f}s")
     elif a.cmd == "demo-table":
-        print(format_demo_table(demo_table(a.seeds, a.seed0)))
+        print(format_demo_table(demo_table(a.seeds, a.seed0, task=a.task)))
     elif a.cmd == "disturbance-table":
         print(disturbance_table(a.seeds, a.seed0, _noise_from_args(a)))
     elif a.cmd == "clearance-sweep":

@@ -62,12 +62,15 @@ class Config:
     threads: int = 0              # torch CPU threads (0: torch's default)
     run_dir: str = ""             # default runs/<env>-<method>-s<seed>
     data_dir: str = "data"        # where dataset files are read from / generated into (airpods)
+    task: str = "standard"        # airpods difficulty, airpods_env.TASKS (the airpods preset: "easy")
     # flow policy (dit.py)
     horizon: int = 30             # H
     ode_steps: int = 12           # T, Euler steps at inference
+    execute: int = 0              # actions of each sampled chunk executed before re-planning (0: all H)
     dit_dim: int = 1024
     dit_depth: int = 14
     dit_heads: int = 16
+    dit_state_hidden: int = 0     # width of the DiT's state encoder MLP (0: the transformer width, 2 layers)
     # FlowDPG (flowdpg.py)
     alpha: float = 0.5
     eps: float = 1e-6
@@ -103,6 +106,7 @@ class Config:
     async_rollouts: bool = False  # online: collect rollouts in a separate worker process (RolloutWorker)
     n_demos: int = 200
     eval_episodes: int = 50
+    disturbance_trials: int = 50  # Table q2_disturbance: trials per disturbance family (airpods; 0 = skip)
     # logging
     log_every: int = 50
     diag_every: int = 100         # cosine(FlowDPG direction, BPTT-DPG gradient), toy only
@@ -118,11 +122,13 @@ PRESETS = {
     "toy": dict(threads=1, horizon=8, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256, batch_size=128, alpha=0.25,
                 lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500, n_on=1000, n_sync=500,
                 rollout_every=50, rollout_episodes=8, sarm_steps=1500),
-    # first CPU sizes for AirPods (issue 4): the toy's networks, H = 10 steps (1 s at 10 Hz); untuned
-    "airpods": dict(threads=1, horizon=10, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4, critic_hidden=256,
-                    batch_size=128, alpha=0.25, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300, n_off=1500,
-                    n_on=1000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100, eval_episodes=25,
-                    sarm_steps=1500, async_rollouts=True),
+    # CPU preset for AirPods (issue 4): the toy's networks, H = 10 steps (1 s at 10 Hz) of which the first 5 are
+    # executed before re-planning (open-loop chunks of 10 roughly halved the grasp rate), and 12,000 offline steps
+    # for BC and for FlowDPG (4,000 left BC at a third of the case grasps; 12,000 doubled that)
+    "airpods": dict(threads=1, horizon=10, execute=5, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4,
+                    critic_hidden=256, batch_size=128, alpha=0.25, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300,
+                    n_off=12_000, n_on=3000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100,
+                    eval_episodes=25, sarm_steps=1500, async_rollouts=True, task="easy"),
 }
 
 
@@ -145,15 +151,21 @@ def stage_time_progress(stage, n_stages):
     return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
 
 
-def airpods_demos(n, seed, data_dir="data"):
+def airpods_demos(n, seed, data_dir="data", task="standard"):
     """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
-    seed), generated first if absent.  The file stores the observation before each action, so an episode's
-    final observation is taken to be its last stored one (its stage label is the final stage)."""
-    path = os.path.join(data_dir, "airpods_demos.npz" if n == 100 else f"airpods_demos_n{n}.npz")
+    seed) of the given task difficulty, generated first if absent.  The file stores the observation before each
+    action, so an episode's final observation is taken to be its last stored one (its stage label is the final
+    stage)."""
+    name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}")
+    path = os.path.join(data_dir, name + ".npz")
     if not os.path.exists(path):
-        print(f"[data] {path} not found: generating {n} scripted demonstrations")
-        airpods_env.generate_dataset(path, episodes=n, seed0=0)
+        print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task)")
+        airpods_env.generate_dataset(path, episodes=n, seed0=0, task=task)
     d = airpods_env.load_dataset(path)
+    made_for = d["meta"].get("task", dataclasses.asdict(airpods_env.TASKS["standard"]))
+    if made_for != dataclasses.asdict(airpods_env.get_task(task)):
+        raise ValueError(f"{path} was generated for another task difficulty ({made_for}); delete it or pass "
+                         f"another --data-dir")
     eps = []
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
@@ -164,21 +176,45 @@ def airpods_demos(n, seed, data_dir="data"):
     return eps
 
 
-ENVS = {
-    "toy": dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir: toy_env.generate_demos(n, seed),
-                stage_names=toy_env.STAGE_NAMES, preset="toy"),
-    # Wired for the AirPods run (issue 4); its CPU preset is not tuned yet and online rollouts run in the
-    # learner's process.
-    "airpods": dict(make=lambda: airpods_env.AirPodsEnv(), demos=airpods_demos,
-                    stage_names=airpods_env.STAGE_NAMES, preset="airpods",
-                    make_disturbed=lambda name: airpods_env.AirPodsEnv(disturbance=name)),
-}
+def airpods_rollout_gif(ep, out, label, task):
+    """Render an evaluation rollout after the fact: replay its executed actions from its reset seed."""
+    rec = airpods_env.FrameRecorder(every=3, label=f"{label}  ")
+    info = airpods_env.replay_actions(ep["seed"], ep["actions"], rec, task=task)
+    if info["stage"] != ep["stage"][-1]:
+        print(f"[media] warning: the replay of seed {ep['seed']} ended in stage {info['stage']}, the rollout in "
+              f"{ep['stage'][-1]}")
+    return rec.save(out)
+
+
+def airpods_spec(task):
+    A = airpods_env
+    return dict(make=lambda: A.AirPodsEnv(task=task), demos=lambda n, seed, data_dir: airpods_demos(n, seed, data_dir, task),
+                stage_names=A.STAGE_NAMES, preset="airpods",
+                # the env under one disturbance family (Table q2_disturbance); a rollout GIF
+                make_disturbed=lambda name: A.AirPodsEnv(disturbance=name, task=task),
+                media=lambda ep, out, label: airpods_rollout_gif(ep, out, label, task))
+
+
+def toy_spec(task):
+    if task != "standard":
+        raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
+    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir: toy_env.generate_demos(n, seed),
+                stage_names=toy_env.STAGE_NAMES, preset="toy")
+
+
+ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task)
 
 
 # ============================================================================ data
+STD_FLOOR = 1e-2
+
+
 @dataclass
 class Normalizer:
-    """Observation mean/std and per-dimension action range from the offline data (saved with checkpoints)."""
+    """Observation mean/std and per-dimension action range from the offline data (saved with checkpoints).
+    The std has a floor of STD_FLOOR: a dimension that barely moves in the demonstrations (the AirPods case
+    stays level, so its quaternion's std is ~4e-4) would otherwise turn a small tilt at deployment into a
+    z-score of 100 and push the policy far out of its training distribution."""
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_low: np.ndarray
@@ -188,7 +224,7 @@ class Normalizer:
     def fit(episodes):
         obs = np.concatenate([e["obs"] for e in episodes])
         act = np.concatenate([e["actions"] for e in episodes])
-        return Normalizer(obs.mean(0), obs.std(0) + 1e-6, act.min(0), act.max(0))
+        return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, STD_FLOOR), act.min(0), act.max(0))
 
     def obs(self, o):
         return (o - self.obs_mean) / self.obs_std
@@ -256,7 +292,7 @@ class Agent:
 
 def make_agent(cfg, obs_dim, act_dim, method):
     dcfg = DiTConfig(horizon=cfg.horizon, action_dim=act_dim, state_dim=obs_dim, dim=cfg.dit_dim,
-                     depth=cfg.dit_depth, heads=cfg.dit_heads)
+                     depth=cfg.dit_depth, heads=cfg.dit_heads, state_hidden=cfg.dit_state_hidden)
     actor = VelocityField(dcfg).to(cfg.device)
     head = ValueHead(obs_dim, cfg.horizon * act_dim, IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden,
                                                                cfg.critic_layers)).to(cfg.device)
@@ -317,11 +353,12 @@ def update(ag: Agent, b, cfg, k, diagnostics=True):
 
 # ============================================================================ rollouts and evaluation
 def make_policy(actor, norm, cfg, gen):
-    """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve (no critic at inference)."""
+    """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve (no critic at inference); only its
+    first cfg.execute actions are returned (receding horizon; 0 = the whole chunk)."""
     def act(obs):
         s = torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=cfg.device)
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
-        return norm.unact(sample_actions(actor, s, cfg.ode_steps, x0=x0).cpu().numpy())
+        return norm.unact(sample_actions(actor, s, cfg.ode_steps, x0=x0).cpu().numpy())[:, :cfg.execute or cfg.horizon]
     return act
 
 
@@ -341,7 +378,7 @@ def rollout(spec, policy, seeds):
     for env, sd in zip(envs, seeds):
         o, info = env.reset(seed=int(sd))
         eps.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
-                    "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False})
+                    "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False, "seed": int(sd)})
     active = list(range(len(envs)))
     while active:
         chunks = policy(np.stack([eps[i]["obs"][-1] for i in active]))
@@ -379,9 +416,8 @@ def evaluate(spec, policy, n, seed):
     return res, eps
 
 
-def eval_only(path, n_episodes, seed, disturbance=None):
-    """Evaluate a saved policy (policy_<phase>.pt) without training; writes eval_<phase>[_<disturbance>].*
-    next to it.  n_episodes None: the saved run's eval_episodes."""
+def load_policy(path):
+    """A saved policy_<phase>.pt -> (its run's Config on the CPU, Normalizer, actor in eval mode)."""
     try:
         st = torch.load(path, map_location="cpu", weights_only=False)
         saved = Config(**{k: v for k, v in st["config"].items() if k in Config.__dataclass_fields__})
@@ -391,22 +427,85 @@ def eval_only(path, n_episodes, seed, disturbance=None):
     except Exception as e:
         raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})")
     cfg = dataclasses.replace(saved, device="cpu")
-    n_episodes = n_episodes or cfg.eval_episodes
     actor = VelocityField(DiTConfig(horizon=cfg.horizon, action_dim=len(norm.act_low), state_dim=len(norm.obs_mean),
-                                    dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads))
+                                    dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads,
+                                    state_hidden=cfg.dit_state_hidden))
     actor.load_state_dict(st["actor"])
-    spec = ENVS[cfg.env]
+    return cfg, norm, actor.eval()
+
+
+def eval_only(path, n_episodes, seed, disturbance=None):
+    """Evaluate a saved policy (policy_<phase>.pt) without training; writes eval_<phase>[_<disturbance>].*
+    next to it.  n_episodes None: the saved run's eval_episodes."""
+    cfg, norm, actor = load_policy(path)
+    n_episodes = n_episodes or cfg.eval_episodes
+    spec = ENVS[cfg.env](cfg.task)
     if disturbance:
         if "make_disturbed" not in spec:
             raise ValueError(f"--disturbance needs an env with disturbances (airpods), not {cfg.env}")
         spec = dict(spec, make=lambda: spec["make_disturbed"](disturbance))
-    res, _ = evaluate(spec, make_policy(actor.eval(), norm, cfg, torch.Generator().manual_seed(seed)), n_episodes, seed)
+    res, _ = evaluate(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)), n_episodes, seed)
     stem = "eval_" + os.path.basename(path)[len("policy_"):-len(".pt")] + (f"_{disturbance}" if disturbance else "")
     name = stem[len("eval_"):]
     write_table({name: res}, spec, os.path.dirname(path), f"{path}: {n_episodes} episodes, seed {seed}"
                 + (f", disturbance {disturbance} (fired in {100 * res.get('disturbance_fired', 0):.0f}%, "
                    f"recovery {100 * res.get('recovery', float('nan')):.0f}%)" if disturbance else ""), stem)
     return {name: res}
+
+
+def disturbance_table(spec, actors, norm, cfg, n, run):
+    """Table q2_disturbance: for each of the env's disturbance families, n trials of each policy in
+    actors ({"Offline": actor, "+Online": actor}); recovery = end-to-end success among the trials in which
+    the disturbance fired (a policy that never reaches the trigger stage is never disturbed).  Writes
+    disturbance.{md,csv,json} in run and returns {family: {policy: eval results}}."""
+    out, t0 = {}, time.time()
+    for fam in airpods_env.DISTURBANCES:
+        dspec = dict(spec, make=lambda fam=fam: spec["make_disturbed"](fam))
+        out[fam] = {}
+        for name, actor in actors.items():
+            res, eps = evaluate(dspec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)), n, cfg.seed)
+            res["n_fired"] = sum(bool(e.get("disturbed")) for e in eps)
+            res["n_recovered"] = sum(bool(e.get("disturbed")) and e["success"] for e in eps)
+            res["recovery"] = res["n_recovered"] / res["n_fired"] if res["n_fired"] else float("nan")
+            out[fam][name] = res
+        print(f"[disturbance] {fam}: " + ", ".join(f"{k} recovered {r['n_recovered']}/{r['n_fired']} fired"
+                                                    for k, r in out[fam].items()) + f" ({time.time() - t0:.0f} s)")
+    names = list(actors)
+    pct = lambda r: "-" if not r["n_fired"] else f"{100 * r['recovery']:.0f}% ({r['n_recovered']}/{r['n_fired']})"
+    rows = []
+    for fam, res in out.items():
+        a, b = (res[k] for k in names[:2])
+        delta = f"{100 * (b['recovery'] - a['recovery']):+.0f}%" if a["n_fired"] and b["n_fired"] else "-"
+        rows.append([airpods_env.DISTURBANCE_LABELS[fam], pct(a), pct(b), delta,
+                     f"{100 * a['success']:.0f}% / {100 * b['success']:.0f}%"])
+    head = ["Disturbance", *names, "Δ", f"success over all {n} trials ({' / '.join(names)})"]
+    text = (f"Recovery rates (Table q2_disturbance layout): success among the trials in which the disturbance "
+            f"fired (recovered/fired), {n} trials per family, seed {cfg.seed}\n\n{markdown_table(head, rows)}")
+    print(f"\n{text}\n")
+    open(os.path.join(run, "disturbance.md"), "w").write(text + "\n")
+    with open(os.path.join(run, "disturbance.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["disturbance"] + [f"{k} {c}" for k in names for c in ("recovery", "n_recovered", "n_fired", "success")])
+        w.writerows([[fam] + [res[k][c] for k in names for c in ("recovery", "n_recovered", "n_fired", "success")]
+                     for fam, res in out.items()])
+    json.dump(out, open(os.path.join(run, "disturbance.json"), "w"), indent=2)
+    return out
+
+
+def disturbance_table_of_run(run, n, method="flowdpg"):
+    """--disturbance-table RUN: Table q2_disturbance for a finished run's offline and +online policies."""
+    paths = {k: os.path.join(run, f"policy_{method}_{p}.pt") for k, p in (("Offline", "offline"), ("+Online", "online"))}
+    missing = [p for p in paths.values() if not os.path.exists(p)]
+    if missing:
+        raise FileNotFoundError(f"{run} has no {', '.join(os.path.basename(p) for p in missing)} (needs a finished "
+                                f"offline and online phase)")
+    loaded = {k: load_policy(p) for k, p in paths.items()}
+    cfg, norm, _ = loaded["Offline"]
+    spec = ENVS[cfg.env](cfg.task)
+    if "make_disturbed" not in spec:
+        raise ValueError(f"--disturbance-table needs an env with disturbances (airpods), not {cfg.env}")
+    return disturbance_table(spec, {k: v[2] for k, v in loaded.items()}, norm, cfg,
+                             n or cfg.disturbance_trials, run)
 
 
 # ============================================================================ checkpoints and logging
@@ -452,10 +551,13 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox):
     A None in the inbox stops it."""
     torch.set_num_threads(1)
     cfg = dataclasses.replace(Config(**cfg_dict), device="cpu")
-    spec, norm = ENVS[cfg.env], Normalizer(**norm_dict)
+    spec, norm = ENVS[cfg.env](cfg.task), Normalizer(**norm_dict)
     actor = VelocityField(DiTConfig(**state["dit"])).eval()
     gen, n = torch.Generator().manual_seed(seed0), 0
+    import multiprocessing as mp
     while True:
+        if not mp.parent_process().is_alive():           # the learner was killed: do not linger as an orphan
+            return
         while not inbox.empty() or state is None:
             state = inbox.get()
             if state is None:
@@ -729,7 +831,7 @@ def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
 # ============================================================================ the whole run
 def run_one(cfg):
     """Data -> SARM -> methods (offline, online) -> evaluation table.  Returns {row name: eval results}."""
-    spec = ENVS[cfg.env]
+    spec = ENVS[cfg.env](cfg.task)
     run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
     os.makedirs(run, exist_ok=True)
     cfg_path = os.path.join(run, "config.json")
@@ -773,7 +875,7 @@ def run_one(cfg):
     plan = ([("bc", False)] if cfg.method in ("all", "bc") else []) + \
            ([(base, False)] + ([(base, True)] if cfg.n_on > 0 else []) if base != "bc" else [])
     names = {"bc": "BC", "flowdpg": "FlowDPG", "bptt": "BPTT-DPG", "adjoint": "Adjoint-DPG"}
-    results, rollouts, policies, agents = {}, {}, {}, {}
+    results, rollouts, policies, agents, actors = {}, {}, {}, {}, {}
     for method, online in plan:
         phase = f"{method}_{'online' if online else 'offline'}"
         if online:
@@ -792,7 +894,7 @@ def run_one(cfg):
         res, eps = evaluate(spec, make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)),
                             cfg.eval_episodes, cfg.seed)
         policies[row] = make_policy(copy.deepcopy(ag.actor), norm, cfg, torch.Generator().manual_seed(cfg.seed + 1))
-        results[row], rollouts[row] = res, eps
+        results[row], rollouts[row], actors[row] = res, eps, copy.deepcopy(ag.actor)
         print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}")
         torch.save({"actor": ag.actor.state_dict(), "head": ag.head.state_dict(), "normalizer": dataclasses.asdict(norm),
                     "config": dataclasses.asdict(cfg), "eval": res}, os.path.join(run, f"policy_{phase}.pt"))
@@ -808,13 +910,24 @@ def run_one(cfg):
         plot_toy_rollouts(rollouts, policies, agents[critic_of or "bc"].head, norm,
                           os.path.join(run, "toy_rollouts.png"),
                           f"V_psi(s), key held ({names[critic_of]} critic)" if critic_of else "V_psi untrained (BC only)")
+    if "media" in spec:                             # the last policy's best evaluation rollout, as a GIF
+        ep = max(rollouts[last], key=lambda e: (e["success"], int(e["flags"].sum()), -len(e["actions"])))
+        t0 = time.time()
+        m = spec["media"](ep, os.path.join(run, "policy_rollout.gif"), last)
+        print(f"[media] {m['gif']} ({m['frames']} frames, seed {ep['seed']}, {int(ep['flags'].sum())} stages "
+              f"reached) and {m['sheet']}, {time.time() - t0:.0f} s")
+    off, on = f"{names[base]} (offline)", f"{names[base]} (+online)"
+    if "make_disturbed" in spec and cfg.disturbance_trials and off in actors and on in actors:
+        disturbance_table(spec, {"Offline": actors[off], "+Online": actors[on]}, norm, cfg, cfg.disturbance_trials, run)
     print(f"[done] {time.time() - t_start:.0f} s; run folder {run}")
     return results
 
 
 def table_columns(spec):
-    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["avg", "success", "return"]
-    return cols, ["method"] + [c.replace("stage/", "") for c in cols]
+    """Table main_airpods' layout: one column per stage, then Overall (end-to-end success) and Avg; + return."""
+    cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "avg", "return"]
+    names = {"success": "Overall", "avg": "Avg"}
+    return cols, ["method"] + [names.get(c, c.replace("stage/", "").replace("_", " ")) for c in cols]
 
 
 def markdown_table(head, rows):
@@ -837,7 +950,9 @@ def write_table(results, spec, run, caption, stem="results"):
 
 
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
-    """Mean +- sample std over seeds, one row per method (the README table)."""
+    """Mean +- sample std over seeds, one row per method (the README table); with each seed's
+    <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
+    Writes summary.md and summary.csv (the per-seed values) in out_dir."""
     cols, head = table_columns(spec)
     rows = []
     for name in all_results[0]:
@@ -848,9 +963,41 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
             cells.append(f"{x.mean():.2f} ± {sd:.2f}" if c == "return" else f"{x.mean():.0f} ± {sd:.0f}%")
         rows.append(cells)
     text = f"mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each\n\n{markdown_table(head, rows)}"
+    dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
+    if all(os.path.exists(p) for p in dist_paths):
+        dist = [json.load(open(p)) for p in dist_paths]
+        names = list(next(iter(dist[0].values())))
+        drows = []
+        for fam in dist[0]:
+            cell = []
+            for k in names:
+                rec, fired = sum(d[fam][k]["n_recovered"] for d in dist), sum(d[fam][k]["n_fired"] for d in dist)
+                cell.append((rec / fired if fired else float("nan"), rec, fired))
+            pct = lambda c: "-" if not c[2] else f"{100 * c[0]:.0f}% ({c[1]}/{c[2]})"
+            delta = f"{100 * (cell[1][0] - cell[0][0]):+.0f}%" if cell[0][2] and cell[1][2] else "-"
+            drows.append([airpods_env.DISTURBANCE_LABELS[fam], pct(cell[0]), pct(cell[1]), delta])
+        text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), recovered/fired pooled over seeds "
+                 f"{seeds}\n\n{markdown_table(['Disturbance', *names, 'Δ'], drows)}")
     print(f"\n{text}")
     os.makedirs(out_dir, exist_ok=True)
     open(os.path.join(out_dir, "summary.md"), "w").write(text + "\n")
+    with open(os.path.join(out_dir, "summary.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["seed"] + head)
+        w.writerows([[sd, name] + [r[name][c] for c in cols] for sd, r in zip(seeds, all_results) for name in r])
+
+
+def summarize_dir(base):
+    """--summarize DIR: the seeds table of finished runs DIR/s<seed>/ (run separately, e.g. in parallel)."""
+    runs = sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
+                  and os.path.exists(os.path.join(base, d, "results.json"))) if os.path.isdir(base) else []
+    if not runs:
+        raise FileNotFoundError(f"{base} has no finished runs s<seed>/results.json")
+    cfgs = [json.load(open(os.path.join(base, d, "config.json"))) for d in runs]
+    cfg = Config(**{k: v for k, v in cfgs[0].items() if k in Config.__dataclass_fields__})
+    all_res = [json.load(open(os.path.join(base, d, "results.json"))) for d in runs]
+    summarize_seeds(all_res, ENVS[cfg.env](cfg.task), base, [c["seed"] for c in cfgs], cfg.eval_episodes)
+    return all_res
 
 
 # ============================================================================ command line
@@ -869,13 +1016,21 @@ def parse_args(argv=None):
     p.add_argument("--device", default="cpu")
     p.add_argument("--run-dir", default="")
     p.add_argument("--data-dir", default="data")
+    p.add_argument("--task", choices=sorted(airpods_env.TASKS), default=None,
+                   help="airpods task difficulty (default: the preset's; airpods preset: easy, paper preset: standard)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--eval-only", metavar="POLICY", default=None,
                    help="evaluate a saved run folder's policy_<phase>.pt without training")
     p.add_argument("--disturbance", choices=airpods_env.DISTURBANCES, default=None,
-                   help="with --eval-only on airpods: the disturbance family (Table q2_disturbance)")
+                   help="with --eval-only on airpods: one disturbance family")
+    p.add_argument("--summarize", metavar="DIR", default=None,
+                   help="mean ± std table of finished runs DIR/s<seed>/ (e.g. seeds run in parallel with --run-dir)")
+    p.add_argument("--disturbance-table", metavar="RUN", default=None,
+                   help="Table q2_disturbance (all families, offline vs +online) for a finished airpods run folder")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
-                 "horizon", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes", "sarm_steps"):
+                 "horizon", "execute", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes",
+                 "sarm_steps", "disturbance_trials", "dit_dim", "dit_depth", "dit_heads", "dit_state_hidden",
+                 "critic_hidden"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     for name in ("alpha", "lambda_max", "mu_cons", "lr_actor", "lr_critic"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
@@ -889,17 +1044,20 @@ def parse_args(argv=None):
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
                  resume=a.resume,
                  use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward)
-    cfg = dataclasses.replace(cfg, **PRESETS[a.preset or ENVS[a.env]["preset"]])
+    cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
                  and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}
+    may_be_zero = ("n_on", "n_warmup", "execute", "disturbance_trials")
     for k, v in overrides.items():
-        if type(v) is int and v < (1 if k not in ("n_on", "n_warmup") else 0):
-            p.error(f"--{k.replace('_', '-')} must be {'>= 0' if k in ('n_on', 'n_warmup') else 'positive'}, got {v}")
+        if type(v) is int and v < (0 if k in may_be_zero else 1):
+            p.error(f"--{k.replace('_', '-')} must be {'>= 0' if k in may_be_zero else 'positive'}, got {v}")
     cfg = dataclasses.replace(cfg, **overrides)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         p.error(f"--device {cfg.device} requested but CUDA is not available here")
     if cfg.horizon <= 0 or cfg.batch_size < 2 or cfg.dit_dim % cfg.dit_heads:
         p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
+    if cfg.execute > cfg.horizon:
+        p.error(f"--execute {cfg.execute} is longer than the chunk (horizon {cfg.horizon})")
     if a.disturbance and not a.eval_only:
         p.error("--disturbance is an evaluation option: use it with --eval-only POLICY")
     return cfg, a
@@ -909,11 +1067,15 @@ def main(argv=None):
     cfg, a = parse_args(argv)
     if a.eval_only:
         return eval_only(a.eval_only, a.eval_episodes, cfg.seed, a.disturbance)
+    if a.disturbance_table:
+        return disturbance_table_of_run(a.disturbance_table, a.disturbance_trials)
+    if a.summarize:
+        return summarize_dir(a.summarize)
     seeds = a.seeds
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
         all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]
-        summarize_seeds(all_res, ENVS[cfg.env], base, seeds, cfg.eval_episodes)
+        summarize_seeds(all_res, ENVS[cfg.env](cfg.task), base, seeds, cfg.eval_episodes)
         return all_res
     return run_one(cfg)
 

@@ -139,6 +139,42 @@ def test_insertion_clearance(env, bias_xy, bias_yaw_deg, expect):
     assert bool(E.pod_seated(env.data, env.ids, "R")) is expect
 
 
+@pytest.mark.parametrize("task,expect", [("standard", False), ("easy", True)])
+def test_task_difficulty_sets_the_clearance(task, expect):
+    """A 3 mm slot error: beyond the standard task's 1.5 mm clearance, within the easy task's 5 mm."""
+    e = E.AirPodsEnv(task=task)
+    r = E.run_demo(e, 0, E.DemoNoise.off(insert_bias_xy=(0.003, 0.0), max_retries=0), record=False)
+    assert r["stage_reached"][2], "R pod was not grasped"
+    assert bool(r["stage_reached"][3]) is expect
+    assert bool(E.pod_seated(e.data, e.ids, "R", e.task.clearance)) is expect
+
+
+def test_task_difficulty_sets_grasp_radius_and_randomisation():
+    std, easy = E.AirPodsEnv(), E.AirPodsEnv(task="easy")
+    cases = {name: np.array([[*env.reset(seed=s)[0][26:28]] for s in range(40)]) for name, env in
+             (("standard", std), ("easy", easy))}
+    spread = {k: np.abs(v - np.array(E.CASE_INIT)).max() for k, v in cases.items()}
+    assert 0.015 < spread["standard"] <= 0.02 + 1e-3 and spread["easy"] <= 0.01 + 1e-3
+    for env in (std, easy):                                  # pinch 20 mm above the case grasp site, gripper shut
+        env.reset(seed=0)
+        site = env.site_pos("case_grasp")
+        yaw = E.nearest_mod_pi(E.mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[0])
+        for _ in range(40):                                  # drive there with actions, gripper open
+            a = np.zeros(10)
+            a[:3] = np.clip((site + np.array([0, 0, 0.02]) - env._p_cmd[0]) / E.DPOS_SCALE, -0.8, 0.8)
+            a[3] = np.clip(E.wrap(yaw - env._yaw_cmd[0]) / E.DYAW_SCALE, -1, 1)
+            a[4] = a[9] = -1.0
+            env.step(a)
+        d = np.linalg.norm(env.pinch_pose(0)[0] - site)
+        assert 0.016 < d < 0.024, d
+        info = env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])[-1]
+        for _ in range(3):
+            info = env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])[-1]
+        assert (env.held(0) == "case") is (env is easy)      # capture radius 15 mm vs 30 mm
+    with pytest.raises(ValueError, match="task must be one of"):
+        E.AirPodsEnv(task="trivial")
+
+
 def test_lid_hinge_limits_and_hold(env):
     env.reset(seed=0)
     env.attach(0, "case")  # the left arm holds the case still (weld keeps the current relative pose)

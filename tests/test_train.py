@@ -122,11 +122,26 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4", "--rollout-every", "4",
                       "--rollout-episodes", "1", "--eval-episodes", "1", "--sarm-steps", "10", "--log-every", "2",
-                      "--ckpt-every", "4", "--batch-size", "8", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+                      "--ckpt-every", "4", "--batch-size", "8", "--disturbance-trials", "2", "--execute", "5",
+                      "--run-dir", run, "--data-dir", str(tmp_path / "data")])
     assert list(res) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
-    assert os.path.exists(tmp_path / "data" / "airpods_demos_n3.npz")
+    assert os.path.exists(tmp_path / "data" / "airpods_demos_easy_n3.npz")            # the preset's task
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
+    head = open(os.path.join(run, "results.md")).read().splitlines()[2]       # Table main_airpods' layout
+    assert head.split("|")[1:-1][-4:] == [" place case ", " Overall ", " Avg ", " return "]
+    assert os.path.getsize(os.path.join(run, "policy_rollout.gif")) > 0
+    # Table q2_disturbance: 4 families x (offline, +online), 2 trials each
+    dist = json.load(open(os.path.join(run, "disturbance.json")))
+    assert list(dist) == ["regrasp", "reopen", "reinsert", "adapt_grasp"]
+    for fam in dist.values():
+        assert set(fam) == {"Offline", "+Online"}
+        for r in fam.values():
+            assert 0 <= r["n_recovered"] <= r["n_fired"] <= 2
+    text = open(os.path.join(run, "disturbance.md")).read()
+    assert "Re-grasp (object replaced in tray)" in text and "| Offline | +Online | Δ |" in text
+    again = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])   # later, from the saved run
+    assert again["reopen"]["Offline"]["n_fired"] == dist["reopen"]["Offline"]["n_fired"]
 
 
 def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
@@ -152,3 +167,51 @@ def test_online_phase_with_async_worker(tmp_path):
     rows = read_metrics(str(tmp_path / "run"))
     assert "FlowDPG (+online)" in res
     assert [r["step"] for r in rows if r["phase"] == "flowdpg_online"][-1] == 10
+
+
+def _kill_when(proc, ck, lo, hi, timeout=240):
+    """SIGKILL proc once checkpoint ck holds a step in (lo, hi); returns that step."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.exists(ck):
+            try:
+                step = torch.load(ck, weights_only=False)["step"]
+            except Exception:                    # being replaced right now
+                step = None
+            if step is not None and lo < step < hi:
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                return step
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError(f"{ck} never reached a step in ({lo}, {hi}); exit code {proc.poll()}: {proc.stderr.read()[-500:]}")
+
+
+def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
+    """AirPods, tiny: SIGKILL in the offline phase, resume; SIGKILL in the online phase (async worker),
+    resume; the run ends with every logged step exactly once and the online buffer carried over."""
+    run = str(tmp_path / "run")
+    args = [sys.executable, "train.py", "--env", "airpods", "--method", "flowdpg", "--n-demos", "3",
+            "--n-off", "300", "--n-on", "200", "--n-sync", "50", "--rollout-episodes", "1", "--eval-episodes", "1",
+            "--sarm-steps", "10", "--log-every", "10", "--ckpt-every", "20", "--batch-size", "8", "--horizon", "4",
+            "--execute", "2", "--disturbance-trials", "0", "--run-dir", run, "--data-dir", str(tmp_path / "data")]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    popen = lambda extra: subprocess.Popen(args + extra, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                           text=True, env=env)
+    k_off = _kill_when(popen([]), os.path.join(run, "ckpt_flowdpg_offline.pt"), 0, 300)
+    proc = popen(["--resume"])
+    ck_on = os.path.join(run, "ckpt_flowdpg_online.pt")
+    k_on = _kill_when(proc, ck_on, 0, 200)
+    assert f"[flowdpg_offline] resumed at step {k_off}/300" in proc.stdout.read()
+    n_eps_killed = torch.load(ck_on, weights_only=False)["n_eps"]
+    out = subprocess.run(args + ["--resume"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert f"[flowdpg_online] resumed at step {k_on}/200" in out.stdout
+    rows = read_metrics(run)
+    for phase, n in (("flowdpg_offline", 300), ("flowdpg_online", 200)):
+        steps = [r["step"] for r in rows if r["phase"] == phase]
+        assert steps == list(range(10, n + 1, 10)), phase                    # no gaps, no repeats
+    final = torch.load(ck_on, weights_only=False)
+    assert final["done"] and final["n_eps"] >= n_eps_killed > 0
+    assert len(final["on_buf"]["s"]) > 0
+    assert os.path.exists(os.path.join(run, "results.md")) and os.path.exists(os.path.join(run, "policy_rollout.gif"))
