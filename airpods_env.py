@@ -60,6 +60,12 @@ Randomisation (reset): case origin (0.50, 0.08) +- 0.02 m in x and y, yaw +- 0.2
 +- 0.01 m around its tray spot (tray at (0.50, -0.12), R pod at tray y - 0.03, L pod at y + 0.03), yaw +- 0.25 rad.
 Lid hinge: range [0, 1.92] rad, frictionloss 0.02 N m (about 6x the lid's gravity torque), so it stays put.
 
+Task difficulty (`Task`, AirPodsEnv(task=...)): everything above is TASKS["standard"]. TASKS["easy"], the
+task of train.py's CPU preset, widens the pocket clearance to 5 mm per side, doubles the grasp capture radii
+and halves the reset randomisation (case +- 0.01 m, +- 0.12 rad; pods +- 5 mm, +- 0.12 rad). With the small
+CPU policy and budget nothing got past the standard task's 1.5 mm insertions; the easy task keeps all eight
+stages and their contact (pods still enter real pockets), with looser tolerances.
+
 Stages (privileged detector `detect_stage`, reads sim state only): info["stage"] in 0..8 is the largest k
 whose condition C_k holds:
     C1 case held                      C2 C1 + lid open (> 1.3 rad)          C3 C2 + R pod held (not seated)

@@ -35,7 +35,6 @@ class DiTConfig:
     depth: int = 14          # number of DiTBlocks
     heads: int = 16
     mlp_ratio: float = 4.0
-    state_hidden: int = 0    # state encoder: 0 = Linear(S, dim)-SiLU-Linear(dim, dim); > 0 = a 3-layer MLP this wide
 
     def __post_init__(self):
         for k in ("horizon", "action_dim", "state_dim", "dim", "depth", "heads"):
@@ -116,10 +115,7 @@ class VelocityField(nn.Module):
         self.x_embed = nn.Linear(cfg.action_dim, cfg.dim)
         self.pos_embed = nn.Parameter(0.02 * torch.randn(1, cfg.horizon, cfg.dim))
         self.t_embed = TimestepEmbedder(cfg.dim)
-        sh = cfg.state_hidden
-        self.s_embed = (nn.Sequential(nn.Linear(cfg.state_dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim)) if not sh
-                        else nn.Sequential(nn.Linear(cfg.state_dim, sh), nn.SiLU(), nn.Linear(sh, sh), nn.SiLU(),
-                                           nn.Linear(sh, cfg.dim)))
+        self.s_embed = nn.Sequential(nn.Linear(cfg.state_dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim))
         self.blocks = nn.ModuleList(DiTBlock(cfg.dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.final = FinalLayer(cfg.dim, cfg.action_dim)
 

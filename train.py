@@ -5,7 +5,9 @@
     python train.py --env toy --method bptt        # one method: bc | flowdpg | bptt | adjoint
     python train.py --env toy --resume             # continue an interrupted run in its run folder
     python train.py --eval-only RUN/policy_flowdpg_online.pt   # evaluate a saved policy
-    python train.py --env airpods                  # the same pipeline on the MuJoCo task (preset untuned)
+    python train.py --env airpods                  # the same pipeline on the MuJoCo task (+ Table q2_disturbance)
+    python train.py --summarize runs/airpods-all   # mean +- std of runs/airpods-all/s<seed>/ run separately
+    python train.py --disturbance-table RUN        # Table q2_disturbance for a finished airpods run
 
 Pipeline (Sec. 3.3):
   1. demonstrations D_off from the env's scripted demonstrator, chunked into (o_t, a_{t:t+H}, o_{t+H});
@@ -16,7 +18,11 @@ Pipeline (Sec. 3.3):
      D_off and D_on, and the deployed policy is synced every N_sync steps.  The rollouts come from the
      learner's process between updates (default: reproducible under a seed) or, with --async-rollouts, from
      a RolloutWorker process that runs alongside the learner;
-  5. evaluation on fresh seeds: per-stage success (stage reached, retries allowed), Avg, Overall, return.
+  5. evaluation on fresh seeds: per-stage success (stage reached, retries allowed), Overall, Avg, return
+     (Table main_airpods' layout); on airpods also the recovery rate of the offline and +online policies
+     under each disturbance family (Table q2_disturbance) and a GIF of one rollout.
+Policies are sampled by the Euler ODE solve and the first `execute` actions of each chunk are run before
+re-planning (receding horizon; execute 0 runs the whole chunk, as the toy does).
 
 Methods: bc = lambda 0, no critic in the actor loss; flowdpg = Eqs. (project)-(cons); bptt / adjoint =
 vanilla DPG through the ODE (App. A), blended like FlowDPG: (1 - lam) L_BC + mu L_cons + lam L_DPG / mean|Q|
@@ -24,7 +30,7 @@ vanilla DPG through the ODE (App. A), blended like FlowDPG: (1 - lam) L_BC + mu 
 
 A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, resumable), the policies
 (policy_<phase>.pt), results.{md,csv,json} and plots (curves.png, stage_coverage.png, rollout_values.png; for
-the toy also toy_rollouts.png).
+the toy also toy_rollouts.png; for airpods also policy_rollout.gif and disturbance.{md,csv,json}).
 """
 import argparse
 import copy
@@ -70,7 +76,6 @@ class Config:
     dit_dim: int = 1024
     dit_depth: int = 14
     dit_heads: int = 16
-    dit_state_hidden: int = 0     # width of the DiT's state encoder MLP (0: the transformer width, 2 layers)
     # FlowDPG (flowdpg.py)
     alpha: float = 0.5
     eps: float = 1e-6
@@ -292,7 +297,7 @@ class Agent:
 
 def make_agent(cfg, obs_dim, act_dim, method):
     dcfg = DiTConfig(horizon=cfg.horizon, action_dim=act_dim, state_dim=obs_dim, dim=cfg.dit_dim,
-                     depth=cfg.dit_depth, heads=cfg.dit_heads, state_hidden=cfg.dit_state_hidden)
+                     depth=cfg.dit_depth, heads=cfg.dit_heads)
     actor = VelocityField(dcfg).to(cfg.device)
     head = ValueHead(obs_dim, cfg.horizon * act_dim, IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden,
                                                                cfg.critic_layers)).to(cfg.device)
@@ -428,8 +433,7 @@ def load_policy(path):
         raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})")
     cfg = dataclasses.replace(saved, device="cpu")
     actor = VelocityField(DiTConfig(horizon=cfg.horizon, action_dim=len(norm.act_low), state_dim=len(norm.obs_mean),
-                                    dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads,
-                                    state_hidden=cfg.dit_state_hidden))
+                                    dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads))
     actor.load_state_dict(st["actor"])
     return cfg, norm, actor.eval()
 
@@ -718,12 +722,16 @@ def pyplot():
 def plot_curves(metrics_path, out):
     plt = pyplot()
     rows = [json.loads(l) for l in open(metrics_path) if l.strip()]
-    keys = ["actor/loss", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err", "actor/q_disc",
-            "diag/cos_flowdpg_bptt", "critic/v_mean"]
+    keys = ["actor/loss", "actor/bc", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err",
+            "actor/q_disc", "diag/cos_flowdpg_bptt", "critic/v_mean", "critic/q_min_mean"]
     phases = [p for p in dict.fromkeys(r["phase"] for r in rows) if p != "sarm"]
     colors = {p: f"C{i}" for i, p in enumerate(phases)}
-    fig, axes = plt.subplots(2, 4, figsize=(16, 6.5))
+    fig, axes = plt.subplots(2, 5, figsize=(20, 6.5))
     for ax, key in zip(axes.flat, keys):
+        if not any(key in r for r in rows):
+            ax.text(0.5, 0.5, f"{key}\nnot logged in this run", ha="center", va="center", fontsize=9)
+            ax.set_axis_off()
+            continue
         for phase in phases:
             pts = [(r["step"], r[key]) for r in rows if r["phase"] == phase and key in r]
             if phase.endswith("online"):
@@ -732,7 +740,9 @@ def plot_curves(metrics_path, out):
             if pts:
                 ax.plot(*zip(*pts), label=phase, lw=1, color=colors[phase])
         ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||", "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
-                      "diag/cos_flowdpg_bptt": "cos(FlowDPG update, BPTT-DPG grad)"}.get(key, key), fontsize=9)
+                      "diag/cos_flowdpg_bptt": "cos(FlowDPG update, BPTT-DPG grad) (toy only)",
+                      "actor/bc": "L_BC (flow matching)", "critic/v_mean": "V_psi(s), batch mean",
+                      "critic/q_min_mean": "min_i Q_phi_i(s, a), batch mean"}.get(key, key), fontsize=9)
         ax.set_xlabel("learner step", fontsize=8)
         if key in ("actor/proj_err", "critic/q_loss", "critic/v_loss"):
             ax.set_yscale("log")
@@ -1029,7 +1039,7 @@ def parse_args(argv=None):
                    help="Table q2_disturbance (all families, offline vs +online) for a finished airpods run folder")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
                  "horizon", "execute", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes",
-                 "sarm_steps", "disturbance_trials", "dit_dim", "dit_depth", "dit_heads", "dit_state_hidden",
+                 "sarm_steps", "disturbance_trials", "dit_dim", "dit_depth", "dit_heads",
                  "critic_hidden"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     for name in ("alpha", "lambda_max", "mu_cons", "lr_actor", "lr_critic"):
