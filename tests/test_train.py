@@ -169,7 +169,7 @@ def test_online_phase_with_async_worker(tmp_path):
     assert [r["step"] for r in rows if r["phase"] == "flowdpg_online"][-1] == 10
 
 
-def _kill_when(proc, ck, lo, hi, timeout=240):
+def _kill_when(proc, ck, lo, hi, log, timeout=600):
     """SIGKILL proc once checkpoint ck holds a step in (lo, hi); returns that step."""
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:
@@ -184,7 +184,8 @@ def _kill_when(proc, ck, lo, hi, timeout=240):
                 return step
         time.sleep(0.05)
     proc.kill()
-    raise AssertionError(f"{ck} never reached a step in ({lo}, {hi}); exit code {proc.poll()}: {proc.stderr.read()[-500:]}")
+    log.seek(0)
+    raise AssertionError(f"{ck} never reached a step in ({lo}, {hi}); exit code {proc.poll()}: {log.read()[-500:]}")
 
 
 def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
@@ -196,13 +197,14 @@ def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
             "--sarm-steps", "10", "--log-every", "10", "--ckpt-every", "20", "--batch-size", "8", "--horizon", "4",
             "--execute", "2", "--disturbance-trials", "0", "--run-dir", run, "--data-dir", str(tmp_path / "data")]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    popen = lambda extra: subprocess.Popen(args + extra, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                           text=True, env=env)
-    k_off = _kill_when(popen([]), os.path.join(run, "ckpt_flowdpg_offline.pt"), 0, 300)
-    proc = popen(["--resume"])
+    logs = [open(tmp_path / f"out{i}.txt", "w+") for i in range(2)]           # files, not pipes: nothing blocks
+    popen = lambda extra, log: subprocess.Popen(args + extra, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                                text=True, env=env)
+    k_off = _kill_when(popen([], logs[0]), os.path.join(run, "ckpt_flowdpg_offline.pt"), 0, 300, logs[0])
     ck_on = os.path.join(run, "ckpt_flowdpg_online.pt")
-    k_on = _kill_when(proc, ck_on, 0, 200)
-    assert f"[flowdpg_offline] resumed at step {k_off}/300" in proc.stdout.read()
+    k_on = _kill_when(popen(["--resume"], logs[1]), ck_on, 0, 200, logs[1])
+    logs[1].seek(0)
+    assert f"[flowdpg_offline] resumed at step {k_off}/300" in logs[1].read()
     n_eps_killed = torch.load(ck_on, weights_only=False)["n_eps"]
     out = subprocess.run(args + ["--resume"], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
