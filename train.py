@@ -379,7 +379,8 @@ def reached_of(info):
 
 
 def rollout(spec, policy, seeds):
-    """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop)."""
+    """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop); the
+    stored actions are the executed ones, clipped to the env's action box."""
     envs = [spec["make"]() for _ in seeds]
     eps = []
     for env, sd in zip(envs, seeds):
@@ -391,7 +392,10 @@ def rollout(spec, policy, seeds):
         chunks = policy(np.stack([eps[i]["obs"][-1] for i in active]))
         still = []
         for j, i in enumerate(active):
+            space = getattr(envs[i], "action_space", None)
             for a in chunks[j]:
+                if space is not None:               # store what is executed: both envs clip to their box
+                    a = np.clip(a, space.low, space.high)
                 o, r, term, trunc, info = envs[i].step(a)
                 e = eps[i]
                 e["obs"].append(o); e["actions"].append(a); e["stage"].append(info["stage"])
