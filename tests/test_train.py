@@ -146,7 +146,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
 
 def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
     cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "2"])
-    demos = train.ENVS["toy"]["demos"](4, 0, "data")
+    demos = train.ENVS["toy"]("standard")["demos"](4, 0, "data")
     norm = train.Normalizer.fit(demos)
     ag = train.make_agent(cfg, 5, 2, "flowdpg")
     w = train.RolloutWorker(cfg, norm, ag.actor, seed0=123)
