@@ -152,7 +152,6 @@ POD_HALF = (0.005, 0.011, 0.020)
 CLEARANCE = 0.0015  # per side, pocket vs pod
 CASE_X, CASE_Y, CASE_H = 0.065, 0.025, 0.050  # half length, half width, full height
 CASE_FLOOR = 0.008  # pocket floor height in the case frame
-POCKET_HALF = (POD_HALF[0] + CLEARANCE, POD_HALF[1] + CLEARANCE)
 SLOT_X = {"R": 0.035, "L": 0.0}  # pocket centres along the case x axis
 CASE_GRASP_X = -0.045
 LID_T = 0.003  # lid half thickness

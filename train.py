@@ -423,8 +423,17 @@ def evaluate(spec, policy, n, seed):
                 "return": float(np.mean([e["return"] for e in eps]))})
     fired = [e["success"] for e in eps if e.get("disturbed")]
     if fired:                                   # disturbance runs: recovery = success among disturbed episodes
-        res.update({"disturbance_fired": len(fired) / len(eps), "recovery": float(np.mean(fired))})
+        res.update({"disturbance_fired": len(fired) / len(eps), "recovery": float(np.mean(fired)),
+                    "n_fired": len(fired), "n_recovered": int(sum(fired))})
     return res, eps
+
+
+def q2_row(label, cells):
+    """One row of Table q2_disturbance: cells = [(recovered, fired)] per policy, then the Δ of the first two."""
+    pct = lambda rec, fired: f"{100 * rec / fired:.0f}% ({rec}/{fired})" if fired else "-"
+    (ra, fa), (rb, fb) = cells[:2]
+    delta = f"{100 * (rb / fb - ra / fa):+.0f}%" if fa and fb else "-"
+    return [label, *(pct(*c) for c in cells), delta]
 
 
 def load_policy(path):
@@ -473,31 +482,23 @@ def disturbance_table(spec, actors, norm, cfg, n, run):
         dspec = dict(spec, make=lambda fam=fam: spec["make_disturbed"](fam))
         out[fam] = {}
         for name, actor in actors.items():
-            res, eps = evaluate(dspec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)), n, cfg.seed)
-            res["n_fired"] = sum(bool(e.get("disturbed")) for e in eps)
-            res["n_recovered"] = sum(bool(e.get("disturbed")) and e["success"] for e in eps)
-            res["recovery"] = res["n_recovered"] / res["n_fired"] if res["n_fired"] else float("nan")
-            out[fam][name] = res
+            res, _ = evaluate(dspec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)), n, cfg.seed)
+            out[fam][name] = {"n_fired": 0, "n_recovered": 0, "recovery": float("nan"), **res}
         print(f"[disturbance] {fam}: " + ", ".join(f"{k} recovered {r['n_recovered']}/{r['n_fired']} fired"
                                                     for k, r in out[fam].items()) + f" ({time.time() - t0:.0f} s)")
     names = list(actors)
-    pct = lambda r: "-" if not r["n_fired"] else f"{100 * r['recovery']:.0f}% ({r['n_recovered']}/{r['n_fired']})"
-    rows = []
-    for fam, res in out.items():
-        a, b = (res[k] for k in names[:2])
-        delta = f"{100 * (b['recovery'] - a['recovery']):+.0f}%" if a["n_fired"] and b["n_fired"] else "-"
-        rows.append([airpods_env.DISTURBANCE_LABELS[fam], pct(a), pct(b), delta,
-                     f"{100 * a['success']:.0f}% / {100 * b['success']:.0f}%"])
+    rows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam], [(res[k]["n_recovered"], res[k]["n_fired"]) for k in names])
+            + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)] for fam, res in out.items()]
     head = ["Disturbance", *names, "Δ", f"success over all {n} trials ({' / '.join(names)})"]
     text = (f"Recovery rates (Table q2_disturbance layout): success among the trials in which the disturbance "
             f"fired (recovered/fired), {n} trials per family, seed {cfg.seed}\n\n{markdown_table(head, rows)}")
     print(f"\n{text}\n")
     open(os.path.join(run, "disturbance.md"), "w").write(text + "\n")
+    cols = ("recovery", "n_recovered", "n_fired", "success")
     with open(os.path.join(run, "disturbance.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["disturbance"] + [f"{k} {c}" for k in names for c in ("recovery", "n_recovered", "n_fired", "success")])
-        w.writerows([[fam] + [res[k][c] for k in names for c in ("recovery", "n_recovered", "n_fired", "success")]
-                     for fam, res in out.items()])
+        w.writerow(["disturbance"] + [f"{k} {c}" for k in names for c in cols])
+        w.writerows([[fam] + [res[k][c] for k in names for c in cols] for fam, res in out.items()])
     json.dump(out, open(os.path.join(run, "disturbance.json"), "w"), indent=2)
     return out
 
@@ -983,15 +984,9 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval):
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]
         names = list(next(iter(dist[0].values())))
-        drows = []
-        for fam in dist[0]:
-            cell = []
-            for k in names:
-                rec, fired = sum(d[fam][k]["n_recovered"] for d in dist), sum(d[fam][k]["n_fired"] for d in dist)
-                cell.append((rec / fired if fired else float("nan"), rec, fired))
-            pct = lambda c: "-" if not c[2] else f"{100 * c[0]:.0f}% ({c[1]}/{c[2]})"
-            delta = f"{100 * (cell[1][0] - cell[0][0]):+.0f}%" if cell[0][2] and cell[1][2] else "-"
-            drows.append([airpods_env.DISTURBANCE_LABELS[fam], pct(cell[0]), pct(cell[1]), delta])
+        drows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam],
+                        [tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names])
+                 for fam in dist[0]]
         text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), recovered/fired pooled over seeds "
                  f"{seeds}\n\n{markdown_table(['Disturbance', *names, 'Δ'], drows)}")
     print(f"\n{text}")
