@@ -106,7 +106,10 @@ PRESETS = {
     "airpods": dict(threads=1, horizon=10, execute=5, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4,
                     critic_hidden=256, batch_size=128, alpha=0.1, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300,
                     n_off=12_000, n_on=3000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100,
-                    eval_episodes=25, sarm_steps=1500, async_rollouts=True, task="easy"),
+                    eval_episodes=25, sarm_steps=1500, async_rollouts=True, task="easy",
+                    # issue 9: EMA 0.999 of the actor's weights took BC from 0 % to 28 % Overall, and x0 = 0 at
+                    # deployment to 48 / 68 / 48 % over seeds 0-2 (AIRPODS_NOTES.md, "Issue 9")
+                    ema_decay=0.999, x0_zero=True),
 }
 
 
@@ -175,8 +178,9 @@ def parse_args(argv=None):
     p.add_argument("--oracle-reward", action="store_true", help="use the env's privileged stage/progress, not SARM")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=None,
                    help="cosine: actor and critic learning rates decayed to 0 over each phase (default: constant)")
-    p.add_argument("--x0-zero", action="store_true", default=None,
-                   help="deployment: start the ODE solve at x0 = 0 instead of a draw from N(0, I)")
+    p.add_argument("--x0-zero", action=argparse.BooleanOptionalAction, default=None,
+                   help="deployment: start the ODE solve at x0 = 0 instead of a draw from N(0, I) (default on for "
+                        "airpods, off for the toy); online data collection always draws x0")
     p.add_argument("--async-rollouts", action=argparse.BooleanOptionalAction, default=None,
                    help="online rollouts in a separate worker process (default on for airpods, off for the toy; "
                         "async runs are not reproducible bit for bit). The worker ends with the learner: on Ctrl-C "

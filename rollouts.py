@@ -23,16 +23,17 @@ from reports import write_disturbance_table, write_table
 
 
 # ============================================================================ policy, rollouts, evaluation
-def make_policy(actor, norm, cfg, gen, sampler=None):
+def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
     """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve of actor (no critic at inference),
     or by sampler(s, x0) where given (a baseline's policy, train.chunk_sampler); only the chunk's first
-    cfg.execute actions are returned (receding horizon; 0 = the whole chunk)."""
+    cfg.execute actions are returned (receding horizon; 0 = the whole chunk).  cfg.x0_zero starts every solve
+    at x0 = 0 at deployment; explore=True (the online phase's data collection) always draws x0 ~ N(0, I)."""
     sampler = sampler or (lambda s, x0: sample_actions(actor, s, cfg.ode_steps, x0=x0))
 
     def act(obs):
         s = torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=cfg.device)
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
-        if getattr(cfg, "x0_zero", False):          # still a pure ODE solve, from the noise's mean
+        if getattr(cfg, "x0_zero", False) and not explore:   # still a pure ODE solve, from the noise's mean
             x0 = torch.zeros_like(x0)
         return norm.unact(sampler(s, x0).cpu().numpy())[:, :cfg.execute or cfg.horizon]
     return act
@@ -110,12 +111,12 @@ def evaluate(spec, policy, n, seed):
     return res, eps
 
 
-def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=False):
+def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     """Evaluate a saved policy (policy_<phase>.pt) without training; writes
     eval_<phase>[_<disturbance>][_x0zero].* next to it.  n_episodes None: the saved run's eval_episodes;
-    x0_zero: sample every chunk from x0 = 0."""
+    x0_zero True / False: sample every chunk from x0 = 0 / from x0 ~ N(0, I); None: as the saved run did."""
     cfg, norm, actor = load_policy(path)
-    cfg.x0_zero = getattr(cfg, "x0_zero", False) or x0_zero
+    cfg.x0_zero = getattr(cfg, "x0_zero", False) if x0_zero is None else x0_zero
     n_episodes = n_episodes or cfg.eval_episodes
     spec = ENVS[cfg.env](cfg.task)
     if disturbance:
@@ -195,7 +196,7 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
                 if state is None:
                     return
             actor.load_state_dict(state["weights"])
-            eps = rollout(spec, make_policy(actor, norm, cfg, gen), [seed0 + n + i for i in range(cfg.rollout_episodes)])
+            eps = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True), [seed0 + n + i for i in range(cfg.rollout_episodes)])
             n += len(eps)
             outbox.put(eps)
     except KeyboardInterrupt:                 # Ctrl-C reaches the whole process group: the learner stops us too

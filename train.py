@@ -217,7 +217,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
             if workers:                                                                 # D_on <- workers' rollouts
                 eps = [e for i, w in enumerate(workers) for e in w.poll(block=on_buf is None and i == 0)]
             elif online and (on_buf is None or (k - 1) % cfg.rollout_every == 0):       # D_on <- rollouts, in-process
-                eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen, chunk_sampler(ag, deployed, dep_extra, cfg)),
+                eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen, chunk_sampler(ag, deployed, dep_extra, cfg), explore=True),
                               [seed0 + n_eps + i for i in range(cfg.rollout_episodes)])
             if eps:
                 n_eps += len(eps)
@@ -343,7 +343,7 @@ def run_one(cfg):
 def main(argv=None):
     cfg, a = parse_args(argv)
     if a.eval_only:
-        return eval_only(a.eval_only, a.eval_episodes, cfg.seed, a.disturbance, bool(a.x0_zero))
+        return eval_only(a.eval_only, a.eval_episodes, cfg.seed, a.disturbance, a.x0_zero)
     if a.disturbance_table:
         return disturbance_table_of_run(a.disturbance_table, a.disturbance_trials)
     if a.summarize:
