@@ -97,16 +97,20 @@ def open_run_dir(run, cfg, defaults, resume):
 
 
 class Logger:
+    """metrics.jsonl, one line per logged step; path None logs nothing (the ranks other than 0 under torchrun)."""
+
     def __init__(self, path):
         self.path = path
 
     def log(self, phase, k, m):
+        if self.path is None:
+            return
         with open(self.path, "a") as f:
             f.write(json.dumps({"phase": phase, "step": k, **m}) + "\n")
 
     def truncate(self, phase, k):
         """On resume, drop lines of this phase logged after its checkpoint (they will be logged again)."""
-        if not os.path.exists(self.path):
+        if self.path is None or not os.path.exists(self.path):
             return
         keep = [l for l in open(self.path) if l.strip() and not (json.loads(l)["phase"] == phase and json.loads(l)["step"] > k)]
         open(self.path, "w").writelines(keep)

@@ -97,6 +97,20 @@ def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon):
     return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
 
 
+class CriticObjective(nn.Module):
+    """Eqs. (vloss) + (qloss) as one module call, (L_V, L_Q) = objective(s, a, r, s_next, done).  The value head
+    is reached through methods (q_both, value), not forward, so this is what DistributedDataParallel wraps
+    under torchrun (distributed.py); in one process it is the same two function calls."""
+
+    def __init__(self, head: ValueHead, tau, gamma, horizon):
+        super().__init__()
+        self.head, self.tau, self.gamma, self.horizon = head, tau, gamma, horizon
+
+    def forward(self, s, a, r, s_next, done):
+        return (value_loss(self.head, s, a, self.tau),
+                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon))
+
+
 @torch.no_grad()
 def ema_update(target: nn.Module, source: nn.Module, rho):
     """phibar <- (1 - rho) phibar + rho phi."""

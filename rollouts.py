@@ -169,20 +169,21 @@ def disturbance_table_of_run(run, n, method="flowdpg"):
 
 
 # ============================================================================ asynchronous rollouts
-def _exit_with_learner(learner_pid, every_s=0.5):
-    """Watchdog thread of the worker process: os._exit(0) as soon as the learner is gone (SIGKILL included).
-    os._exit skips every finaliser, so the worker ends whatever its main thread is doing: mid-rollout, blocked
-    on a queue, or in multiprocessing's exit handler waiting on a queue's feeder thread that writes into a pipe
+def exit_with_parent(parent_pid, every_s=0.5):
+    """Watchdog thread of a child process (the rollout worker; a torchrun rank, distributed.init): os._exit(0)
+    as soon as its parent, the learner or torchrun, is gone (SIGKILL included).  os._exit skips every
+    finaliser, so the child ends whatever its main thread is doing: mid-rollout, blocked on a queue or a
+    collective, or in multiprocessing's exit handler waiting on a queue's feeder thread that writes into a pipe
     nobody reads any more (without it, such a worker outlived a killed learner forever)."""
-    while os.getppid() == learner_pid:
+    while os.getppid() == parent_pid:
         time.sleep(every_s)
     os._exit(0)
 
 
 def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pid):
     """Worker process: roll out the latest synced policy forever, sending each batch of episodes back.
-    A None in the inbox stops it; so does the learner's death (``_exit_with_learner``) and Ctrl-C."""
-    threading.Thread(target=_exit_with_learner, args=(learner_pid,), daemon=True).start()
+    A None in the inbox stops it; so does the learner's death (``exit_with_parent``) and Ctrl-C."""
+    threading.Thread(target=exit_with_parent, args=(learner_pid,), daemon=True).start()
     outbox.cancel_join_thread()               # at exit, do not wait for episodes the learner will never read
     torch.set_num_threads(1)
     cfg = SimpleNamespace(**{**cfg_dict, "device": "cpu"})

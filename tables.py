@@ -20,6 +20,7 @@ import os
 import re
 
 import baselines
+import distributed
 import train
 from data import ENVS
 from reports import summarize_seeds
@@ -68,8 +69,12 @@ def main(argv=None):
                                        method=",".join(MAIN) if a.table == "main" else "flowdpg")
             print(f"\n[table {a.table}] seed {seed}: {vname} -> {vcfg.run_dir}")
             res = train.run_one(vcfg)
+            if distributed.WORLD.rank:                     # under torchrun rank 0 alone evaluates and reports
+                continue
             rows.update(main_table_rows(res) if a.table == "main" else {vname: final_row(res, "FlowDPG")})
         per_seed.append(rows)
+    if distributed.WORLD.rank:
+        return None
     groups = {train.NAMES[m]: FAMILY_TITLES[baselines.FAMILY[m]] for m in baselines.METHODS}
     groups.update({"FlowDPG (offline)": FAMILY_TITLES["critic-gradient"], "FlowDPG (+online)": FAMILY_TITLES["critic-gradient"]})
     title = {"main": "Table main_airpods", "ablation": "Ablation (Sec. q3)", "reward": "Reward ablation (Sec. q4)"}[a.table]

@@ -49,13 +49,15 @@ import numpy as np
 import torch
 
 import baselines
-from checkpoints import Logger, load_ckpt, open_run_dir, save_ckpt, save_policy
+import distributed
+from checkpoints import Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, save_policy, set_rng_state
 from config import NAMES, Config, method_list, parse_args
 from data import ENVS, Normalizer, add_episodes, cat_buffers, chunk_episodes, label_rewards, sample, to_tensors
 from dit import DiTConfig, VelocityField
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
                      update_direction_cosine)
-from iql import IQLConfig, ValueHead, critic_loss, update_targets, value_loss
+from distributed import WORLD
+from iql import CriticObjective, IQLConfig, ValueHead, update_targets
 from reports import summarize_dir, summarize_seeds, write_run_plots, write_table
 from rollouts import (RolloutWorker, disturbance_table, disturbance_table_of_run, eval_only, evaluate, make_policy,
                       rollout)
@@ -72,6 +74,9 @@ class Agent:
     ema: VelocityField = None     # EMA of the actor's weights (cfg.ema_decay > 0), else None
     extra: dict = None            # a baseline's own modules and optimisers (baselines.make_extra), else {}
     bcfg: baselines.BaselineConfig = None
+    critic_obj: CriticObjective = None    # Eqs. (vloss) + (qloss) of head as one module
+    actor_fwd: torch.nn.Module = None     # inside a phase under torchrun: DDP(actor) and DDP(critic_obj), which
+    critic_fwd: torch.nn.Module = None    # the losses call so that backward averages over ranks (distributed.py)
 
     @property
     def policy(self):
@@ -97,7 +102,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     bcfg = baselines.BaselineConfig(mu_cons=cfg.mu_cons if cfg.use_cons else 0.0)     # the same L_BC as BC's
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
         if method in baselines.METHODS else {}
-    return Agent(actor, head, opt_a, opt_c, method, ema, extra, bcfg)
+    return Agent(actor, head, opt_a, opt_c, method, ema, extra, bcfg, CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon))
 
 
 def chunk_sampler(ag, pol, extra, cfg):
@@ -131,20 +136,22 @@ def actor_step(ag: Agent, b, cfg, k, diagnostics=True):
                                    cfg.ode_steps, cfg.grad_clip)
         ema_step(ag, cfg)
         return m
+    v = ag.actor_fwd or ag.actor            # DDP(actor) under torchrun: backward averages over the ranks
     if ag.method in ("bc", "flowdpg"):
-        loss, m = flowdpg_loss(ag.actor, q_fn, b["s"], b["a"], lam, fcfg, diagnostics=diagnostics)
+        loss, m = flowdpg_loss(v, q_fn, b["s"], b["a"], lam, fcfg, diagnostics=diagnostics)
         loss.backward()
     else:                                   # vanilla DPG through the ODE (App. A), blended with L_BC
-        loss, m = flowdpg_loss(ag.actor, None, b["s"], b["a"], lam, fcfg)   # (1 - lam) L_BC + mu L_cons
+        loss, m = flowdpg_loss(v, None, b["s"], b["a"], lam, fcfg)   # (1 - lam) L_BC + mu L_cons
         x0 = torch.randn_like(b["a"])
         if ag.method == "bptt":
-            dpg, _, q = dpg_bptt_loss(ag.actor, q_fn, b["s"], x0, cfg.ode_steps)
+            dpg, _, q = dpg_bptt_loss(v, q_fn, b["s"], x0, cfg.ode_steps)
             scale = lam / (q.abs().mean().item() + 1e-6)
             (loss + scale * dpg).backward()
         else:
             loss.backward()
             grads, _, q = dpg_adjoint_grad(ag.actor, q_fn, b["s"], x0, cfg.ode_steps)
-            add_grads(list(ag.actor.parameters()), grads, lam / (q.abs().mean().item() + 1e-6))
+            grads = [g * (lam / (q.abs().mean().item() + 1e-6)) for g in grads]   # this rank's TD3+BC scale
+            add_grads(list(ag.actor.parameters()), distributed.average_grads(grads))  # autograd.grad bypasses DDP
         m["actor/q_policy"] = q.mean().item()
     m["actor/grad_norm"] = torch.nn.utils.clip_grad_norm_(ag.actor.parameters(), cfg.grad_clip).item()
     ag.opt_actor.step()
@@ -165,8 +172,7 @@ def update(ag: Agent, b, cfg, k, diagnostics=True, actor=True):
     m = actor_step(ag, b, cfg, k, diagnostics) if actor else {}
     # ---- critics: Eqs. (vloss), (qloss); BC has no critic
     if ag.method != "bc":
-        lv = value_loss(ag.head, b["s"], b["a"], cfg.tau)
-        lq = critic_loss(ag.head, b["s"], b["a"], b["r"], b["s_next"], b["done"], cfg.gamma, cfg.horizon)
+        lv, lq = (ag.critic_fwd or ag.critic_obj)(b["s"], b["a"], b["r"], b["s_next"], b["done"])
         ag.opt_critic.zero_grad(set_to_none=True)
         (lv + lq).backward()
         torch.nn.utils.clip_grad_norm_(ag.opt_critic.param_groups[0]["params"], cfg.grad_clip)
@@ -190,13 +196,18 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
     (and, for a baseline, dep_extra a copy of its modules) that the rollouts run."""
     online, dep_extra = deployed is not None, copy.deepcopy(ag.extra)
     path = os.path.join(run, f"ckpt_{phase}.pt")
-    gen = torch.Generator().manual_seed(cfg.seed * 7919 + len(phase))          # mini-batch draws
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + len(phase) + 1_000_003 * WORLD.rank)  # mini-batch draws
     pol_gen = torch.Generator().manual_seed(cfg.seed * 31 + 1)                 # x0 of the in-process rollouts
     on_buf, k0, n_eps = None, 0, 0
     if cfg.resume and os.path.exists(path):
         st = load_ckpt(path, ag)
         k0, on_buf, n_eps = st["step"], st.get("on_buf"), st.get("n_eps", 0)
-        gen.set_state(st["gen"]); pol_gen.set_state(st["pol_gen"])
+        ranks = st.get("rank_states", [st])                          # one per torchrun rank (distributed.py)
+        if len(ranks) != WORLD.size:
+            raise ValueError(f"{path} was written by {len(ranks)} rank(s); resume it with the same number "
+                             f"(torchrun --nproc_per_node {len(ranks)}), not {WORLD.size}")
+        gen.set_state(ranks[WORLD.rank]["gen"]); pol_gen.set_state(ranks[WORLD.rank]["pol_gen"])
+        set_rng_state(ranks[WORLD.rank]["rng"])
         if online:
             deployed.load_state_dict(st["deployed"])
             baselines.load_extra_state(dep_extra, st["deployed_extra"])
@@ -209,42 +220,49 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
     if online and cfg.async_rollouts and not use_worker:
         print(f"[{phase}] in-process rollouts: the rollout worker runs the flow methods' policies only")
     workers = [RolloutWorker(cfg, norm, deployed, seed0 + n_eps + 50_000_000 * i)   # a seed stream each
-               for i in range(cfg.rollout_workers)] if use_worker else []
+               for i in range(cfg.rollout_workers)] if use_worker and WORLD.rank == 0 else []
+    ag.actor_fwd, ag.critic_fwd = distributed.wrap(ag.actor), distributed.wrap(ag.critic_obj)  # same modules in one process
+    nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     t0, diag_cos, don_diag = time.time(), [], {}
     try:
         for k in range(k0 + 1, n_steps + 1):
             eps = []
             if workers:                                                                 # D_on <- workers' rollouts
                 eps = [e for i, w in enumerate(workers) for e in w.poll(block=on_buf is None and i == 0)]
-            elif online and (on_buf is None or (k - 1) % cfg.rollout_every == 0):       # D_on <- rollouts, in-process
+            elif online and WORLD.rank == 0 and (on_buf is None or (k - 1) % cfg.rollout_every == 0):  # in-process
                 eps = rollout(spec, make_policy(deployed, norm, cfg, pol_gen, chunk_sampler(ag, deployed, dep_extra, cfg), explore=True),
                               [seed0 + n_eps + i for i in range(cfg.rollout_episodes)])
+            if online:
+                eps = distributed.share(eps)                    # rank 0's episodes to every rank: one D_on
             if eps:
                 n_eps += len(eps)
                 on_buf, don_diag = add_episodes(on_buf, eps, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
                                                 cfg.oracle_reward, cfg.device, phase)
             if online and on_buf is not None:                                           # 1:1 mini-batch
-                b = cat_buffers(sample(off_buf, cfg.batch_size // 2, gen), sample(on_buf, cfg.batch_size - cfg.batch_size // 2, gen))
+                b = cat_buffers(sample(off_buf, nb // 2, gen), sample(on_buf, nb - nb // 2, gen))
             else:
-                b = sample(off_buf, cfg.batch_size, gen)
+                b = sample(off_buf, nb, gen)
             for opt, lr in ((ag.opt_actor, cfg.lr_actor), (ag.opt_critic, cfg.lr_critic)):
                 opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, n_steps, online)
             ag.actor.train()
-            m = update(ag, b, cfg, k + (cfg.n_off if online else 0), diagnostics=k % cfg.log_every == 0 or k == n_steps,
+            log_step = k % cfg.log_every == 0 or k == n_steps
+            m = update(ag, b, cfg, k + (cfg.n_off if online else 0), diagnostics=log_step,
                        actor=not (online and k <= cfg.critic_warmup_on))
+            if log_step:
+                m = distributed.mean_metrics(m)                 # the global batch's losses (no-op in one process)
             m["actor/lr"] = ag.opt_actor.param_groups[0]["lr"]
             if online and k % cfg.n_sync == 0:                                          # sync pi_theta to deployment
                 deployed.load_state_dict(ag.policy.state_dict())
                 baselines.load_extra_state(dep_extra, baselines.extra_state_dict(ag.extra))
                 for w in workers:
                     w.sync(deployed)
-            if cfg.env == "toy" and ag.method in ("flowdpg", "bptt", "adjoint") and k % cfg.diag_every == 0:
+            if cfg.env == "toy" and ag.method in ("flowdpg", "bptt", "adjoint") and k % cfg.diag_every == 0 and WORLD.rank == 0:
                 n = min(64, cfg.batch_size)
                 c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
                                             cfg.ode_steps, flowdpg_cfg(cfg))
                 m["diag/cos_flowdpg_bptt"] = c
                 diag_cos.append(c)
-            if k % cfg.log_every == 0 or k == n_steps:
+            if log_step:
                 m.update({"time/elapsed_s": time.time() - t0, **don_diag})
                 logger.log(phase, k, m)
                 cs = f" cos(FlowDPG,BPTT) {np.mean(diag_cos[-5:]):+.2f}" if diag_cos else ""
@@ -258,10 +276,18 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
                          "done": k == n_steps}
                 if online:
                     extra.update(deployed=deployed.state_dict(), deployed_extra=baselines.extra_state_dict(dep_extra))
-                save_ckpt(path, ag, phase, k, extra)
+                ranks = distributed.gather({"gen": gen.get_state(), "pol_gen": pol_gen.get_state(), "rng": rng_state()})
+                if WORLD.size > 1:
+                    extra["rank_states"] = ranks
+                if WORLD.rank == 0:
+                    save_ckpt(path, ag, phase, k, extra)
+        if WORLD.size > 1:
+            distributed.check_in_sync([ag.actor, ag.head], phase)
+            print(f"[{phase}] actor and critic weights identical on all {WORLD.size} ranks")
     finally:
         for w in workers:
             w.stop()
+        ag.actor_fwd = ag.critic_fwd = None
     return ag, on_buf
 
 
@@ -272,17 +298,32 @@ def sarm_rcfg(cfg):
 # ============================================================================ the whole run
 def run_one(cfg):
     """Data -> SARM -> methods (offline, online) -> evaluation table.  Returns {row name: eval results}."""
+    cfg = dataclasses.replace(cfg, device=distributed.init(cfg.device))     # torchrun: join the ranks
+    methods = method_list(cfg.method)
+    if WORLD.size > 1 and (cfg.batch_size % WORLD.size or set(methods) & set(baselines.METHODS)):
+        raise ValueError(f"under torchrun the batch size must divide by the {WORLD.size} ranks (got {cfg.batch_size}) "
+                         f"and the methods must be flow methods (bc, flowdpg, bptt, adjoint): the baselines step "
+                         f"their own optimisers and are not data-parallel")
     spec = ENVS[cfg.env](cfg.task)
     run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
-    open_run_dir(run, dataclasses.asdict(cfg), dataclasses.asdict(Config()), cfg.resume)
-    logger = Logger(os.path.join(run, "metrics.jsonl"))
+    if WORLD.rank == 0:                                 # rank 0 alone writes the run folder and the log
+        open_run_dir(run, dataclasses.asdict(cfg), dataclasses.asdict(Config()), cfg.resume)
+    distributed.barrier()
+    logger = Logger(os.path.join(run, "metrics.jsonl") if WORLD.rank == 0 else None)
+    print(f"[world] world size {WORLD.size}" + (f" ({'nccl' if cfg.device.startswith('cuda') else 'gloo'}): "
+          f"each rank draws {cfg.batch_size // WORLD.size} of every {cfg.batch_size}-sample batch; rank 0 logs, "
+          f"evaluates, checkpoints and holds the rollout workers" if WORLD.size > 1 else ""))
     random.seed(cfg.seed); np.random.seed(cfg.seed); torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_start = time.time()
 
-    # 1. demonstrations D_off
+    # 1. demonstrations D_off (rank 0 first: it generates the dataset file that the other ranks then read)
+    if WORLD.rank:
+        distributed.barrier()
     demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir)
+    if WORLD.rank == 0:
+        distributed.barrier()
     print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "
           f"demo success {np.mean([e['success'] for e in demos]):.0%}")
     norm = Normalizer.fit(demos)
@@ -296,13 +337,12 @@ def run_one(cfg):
                           np.concatenate([e["progress"] for e in ann]), len(spec["stage_names"]),
                           SARMConfig(steps=cfg.sarm_steps), seed=cfg.seed)
     sarm.to("cpu")
-    logger.truncate("sarm", -1)                         # one SARM line per run, also after --resume
+    distributed.broadcast_module(sarm)                  # every rank labels with rank 0's SARM    logger.truncate("sarm", -1)                         # one SARM line per run, also after --resume
     logger.log("sarm", 0, sm)
     off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
 
     # 3.-4. methods: BC first where it is asked for or is a frozen baseline's base, then each method offline
     # and (n_on > 0) online
-    methods = method_list(cfg.method)
     plan = [("bc", False)] * ("bc" in methods or bool(baselines.FROZEN_BASE & set(methods))) + \
         [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + (cfg.n_on > 0)]]
     results, rollouts, policies, agents, actors = {}, {}, {}, {}, {}
@@ -316,9 +356,13 @@ def run_one(cfg):
         else:
             torch.manual_seed(cfg.seed)                 # every method starts from the same initial weights
             ag = make_agent(cfg, obs_dim, act_dim, method, base=agents["bc"].policy if "bc" in agents else None)
+            if WORLD.size > 1:
+                torch.manual_seed(cfg.seed * 1000 + WORLD.rank)  # the same initial weights, each rank its own noise
             ag, _ = train_phase(ag, phase, cfg, cfg.n_off, off_buf, run, logger)
             agents[method] = copy.deepcopy(ag)
             row = NAMES[method] if method == "bc" else f"{NAMES[method]} (offline)"
+        if WORLD.rank:                                  # rank 0 alone evaluates and reports
+            continue
         # 5. evaluation
         pol, pol_extra = copy.deepcopy(ag.policy).eval(), copy.deepcopy(ag.extra)
         sampler = chunk_sampler(ag, pol, pol_extra, cfg)
@@ -330,6 +374,8 @@ def run_one(cfg):
         save_policy(os.path.join(run, f"policy_{phase}.pt"), ag, norm, cfg, res)
 
     # 6. reports: the table, the plots, a GIF (airpods), Table q2_disturbance (airpods)
+    if WORLD.rank:
+        return results
     write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
     write_run_plots(run, cfg, spec, rollouts, policies, {NAMES[m]: ag for m, ag in agents.items()}, sarm, norm)
     off, on = "FlowDPG (offline)", "FlowDPG (+online)"                 # Table q2_disturbance is FlowDPG's
@@ -361,6 +407,7 @@ def run_cli(entry):
     """A command-line entry point: errors in one line, Ctrl-C keeps the last checkpoint (train.py, tables.py)."""
     try:
         entry()
+        distributed.shutdown()
     except (ValueError, FloatingPointError, FileNotFoundError) as e:
         sys.exit(f"error: {e}")
     except KeyboardInterrupt:
