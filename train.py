@@ -8,6 +8,7 @@
     python train.py --env airpods                  # the same pipeline on the MuJoCo task (+ Table q2_disturbance)
     python train.py --summarize runs/airpods-all   # mean +- std of runs/airpods-all/s<seed>/ run separately
     python train.py --disturbance-table RUN        # Table q2_disturbance for a finished airpods run
+    torchrun --standalone --nproc_per_node 2 train.py --env toy   # data-parallel learner (distributed.py)
 
 Pipeline (Sec. 3.3):
   1. demonstrations D_off from the env's scripted demonstrator, chunked into (o_t, a_{t:t+H}, o_{t+H});
@@ -34,7 +35,8 @@ A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, res
 the toy also toy_rollouts.png; for airpods also policy_rollout.gif and disturbance.{md,csv,json}).
 
 This file is the algorithm; beside it: config.py (Config, presets, the command line), data.py (env specs, normaliser, chunks, rewards, buffers), rollouts.py
-(the deployed policy, rollouts, evaluation, the rollout worker), reports.py (plots and tables), checkpoints.py.
+(the deployed policy, rollouts, evaluation, the rollout worker), reports.py (plots and tables), checkpoints.py,
+distributed.py (under torchrun: what each rank does; a plain `python train.py` is world size 1).
 """
 import copy
 import dataclasses

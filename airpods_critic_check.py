@@ -1,0 +1,249 @@
+"""Critic diagnostics of a finished AirPods run (issue 9, step 3): does the learned critic carry what
+FlowDPG's shift needs?
+
+    python airpods_critic_check.py runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
+
+On a fixed random subset of the run's own offline chunks (o_t, x1 = a_{t:t+H}), with the run's saved twin
+critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor and the normaliser, it prints:
+  (a) Q = min_i Q_phi_i(s, x1) on the demonstrator's insertion and pod-grasp attempts, good vs failed, and the
+      ranking AUC P(Q_good > Q_failed) within each stage.  Attempts are labelled by replaying the scripted
+      demonstrator (airpods_scripted.demo_script, same seeds and noise as the dataset, checked action for
+      action) with its attempt counters: an attempt is failed if the demonstrator backed off and retried.
+  (a') with --rollouts N: the same question on the run's own policy, N episodes (x0 = 0): its chunks in the
+      insertion stages, good if the episode later gets past that stage, failed if it never does.
+  (b) Eq. (project) a_hat = x_t + (1 - t) v(x_t, t, s) at random t: |Q(s, a_hat) - Q(s, x1)|, and with
+      Eq. (qgrad) g = grad_a Q(s, a_hat), Eq. (adaptive) Delta = alpha ||u_t|| g / (||g|| + eps):
+      Q(s, a_hat + Delta) - Q(s, a_hat) (does the shift raise Q by the critic's own measure?), against the
+      spread of Q over the subset; also for the deployed chunk (ODE solve from x0 = 0).
+  (c) flowdpg.update_direction_cosine: the cosine between the FlowDPG update (Eq. flowdpg_grad_recap) and the
+      BPTT-DPG gradient (Eq. vanilla_dpg, App. A) under q_fn = min of the twin critics, as train.py uses.
+  (d) on held-pod states of the insertion stages: the cosine between grad_a Q (summed over the chunk, right
+      arm x, y, z, in metres of commanded motion) and the pod-to-pocket vector (xy and xyz) that the sim knows.
+"""
+import argparse
+import os
+import sys
+
+import numpy as np
+import torch
+
+import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
+from airpods_scripted import DemoNoise, demo_script
+from checkpoints import load_policy, safe_load
+from data import ENVS, chunk_episodes
+from dit import VelocityField, sample_actions
+from flowdpg import FlowDPGConfig, adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
+from iql import IQLConfig, ValueHead
+from rollouts import make_policy, rollout
+
+KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
+
+
+def load_run(run, phase):
+    """(cfg, norm, EMA actor, raw actor from the checkpoint or None, ValueHead) of a finished airpods run."""
+    path = os.path.join(run, f"policy_{phase}.pt")
+    if not os.path.exists(path):
+        raise ValueError(f"{path} not found: pass a finished run folder and --phase (e.g. bc_offline, flowdpg_offline)")
+    cfg, norm, actor = load_policy(path)
+    if cfg.env != "airpods":
+        raise ValueError(f"{run} is a {cfg.env} run; this check is for airpods runs")
+    st = safe_load(path, "saved policy")
+    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low),
+                     IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden, cfg.critic_layers))
+    head.load_state_dict(st["head"])
+    raw = None
+    ck = os.path.join(run, f"ckpt_{phase}.pt")
+    if os.path.exists(ck):
+        raw = VelocityField(actor.cfg)
+        raw.load_state_dict(safe_load(ck, "checkpoint")["actor"])
+    return cfg, norm, actor.eval(), raw, head.eval()
+
+
+def replay_attempts(demos, task):
+    """Replay the demonstrator on each dataset seed (same noise, checked action for action).  Per step: the
+    attempt running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod
+    entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and a serial number of the attempt, and,
+    while the right arm holds a pod, the pod-to-pocket vector (m, world frame; NaN otherwise)."""
+    env, labels, vecs, serial = AirPodsEnv(task=task), [], [], 0
+    for e, ep in enumerate(demos):
+        env.reset(seed=e)
+        stats, seg, held, ok, vec = {}, [], [], [], []
+        last, prev = None, {}
+        for i, a in enumerate(demo_script(env, DemoNoise(), np.random.default_rng([e, 12345]), stats)):
+            a = a.astype(np.float32)
+            if i >= len(ep["actions"]) or not np.array_equal(a, ep["actions"][i]):
+                raise ValueError(f"replay of demonstration {e} departs from the dataset at step {i}: regenerate it")
+            for k, c in stats.items():                  # the attempt counter incremented last is the running one
+                if not k.endswith("_ok") and c != prev.get(k, 0):
+                    last = (k, c)
+            prev = dict(stats)
+            seg.append(last); ok.append((stats.get("insert_R_ok", 0), stats.get("insert_L_ok", 0)))
+            pod = env.held(1)
+            held.append(pod)
+            vec.append(env.slot_world(pod[-1])[0] - env.body_pose(pod)[0] if pod in ("pod_R", "pod_L")
+                       else np.full(3, np.nan))
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        n = len(seg)
+        if n != len(ep["actions"]):
+            raise ValueError(f"replay of demonstration {e} has {n} steps, the dataset {len(ep['actions'])}")
+        lab, start = np.full((n, 3), -1, np.int64), 0
+        for i in range(1, n + 1):
+            if i == n or seg[i] != seg[start]:
+                k = None if seg[start] is None else seg[start][0]
+                if k in KEYS:
+                    if k.startswith("insert"):
+                        col = 0 if k == "insert_R" else 1
+                        good = ok[i - 1][col] > (ok[start - 1][col] if start > 0 else 0)
+                    else:
+                        good = held[i - 1] == "pod_" + k[-1]
+                    lab[start:i] = (KEYS.index(k), int(good), serial)
+                    serial += 1
+                start = i
+        labels.append(lab); vecs.append(np.asarray(vec))
+    return np.concatenate(labels), np.concatenate(vecs)
+
+
+def policy_attempts(cfg, norm, actor, head, n, seed):
+    """(a') The run's own deployed policy (x0 = 0), n fresh episodes: its chunks (executed actions, as D_on
+    stores them) in the insertion stages z = 3 (R pod) and z = 5 (L pod); good if the episode later gets past
+    that stage, failed if it never does.  Prints the chunk counts, mean Q and the AUC, over all chunks of the
+    stage and over those of its first 20 steps (before a stuck pod is plain to see)."""
+    spec = ENVS["airpods"](cfg.task)
+    eps = rollout(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)),
+                  [20_000_000 + 1000 * seed + i for i in range(n)])
+    print(f"(a') policy rollouts (x0 = {'0' if cfg.x0_zero else 'N(0, I)'}), {n} episodes, success "
+          f"{np.mean([e['success'] for e in eps]):.0%}: stage | episodes good / failed | chunks good / failed | "
+          f"mean Q good / failed | AUC | AUC first 20 steps")
+    for z in (3, 5):
+        out = {1: [], 0: []}, {1: [], 0: []}
+        n_ep = {1: 0, 0: 0}
+        for e in eps:
+            idx = np.flatnonzero(e["stage"][:-1] == z)
+            if not len(idx):
+                continue
+            good = int(e["stage"][idx[-1]:].max() > z)
+            n_ep[good] += 1
+            ch = chunk_episodes([e], cfg.horizon, False)
+            with torch.no_grad():
+                q = head.q_min(torch.as_tensor(norm.obs(ch["obs"][idx]), dtype=torch.float32),
+                               torch.as_tensor(norm.act(ch["actions"][idx]), dtype=torch.float32)).numpy()
+            out[0][good].append(q); out[1][good].append(q[:20])
+        cat = lambda l: np.concatenate(l) if l else np.zeros(0)
+        (ga, fa), (g20, f20) = ((cat(o[1]), cat(o[0])) for o in out)
+        mq = lambda x: x.mean() if len(x) else float("nan")
+        print(f"    {STAGE_NAMES[z]:12s} | {n_ep[1]} / {n_ep[0]} | {len(ga)} / {len(fa)} | {mq(ga):.3f} / {mq(fa):.3f} | "
+              f"{auc(ga, fa):.3f} | {auc(g20, f20):.3f}")
+
+
+def auc(pos, neg):
+    """P(pos > neg) + 0.5 P(tie), Mann-Whitney."""
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    d = pos[:, None] - neg[None, :]
+    return float((d > 0).mean() + 0.5 * (d == 0).mean())
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run")
+    p.add_argument("--phase", default="flowdpg_offline")
+    p.add_argument("--n", type=int, default=2048, help="random dataset chunks for (b)-(d)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rollouts", type=int, default=0, help="(a') also roll out the run's policy this many episodes")
+    a = p.parse_args(argv)
+    torch.manual_seed(a.seed)
+    cfg, norm, ema, raw, head = load_run(a.run, a.phase)
+    if cfg.method == "bc":
+        print("note: a BC run trains no critic; its critics are the initial weights")
+    demos = ENVS["airpods"](cfg.task)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir)
+    ch = chunk_episodes(demos, cfg.horizon, False)
+    s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
+    x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)
+    q_fn = lambda s, x: head.q_min(s, x)
+    with torch.no_grad():
+        q_all = torch.cat([q_fn(s_all[i:i + 4096], x_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
+    print(f"run {a.run} ({a.phase}): {len(demos)} demos, {len(s_all)} chunks; Q over the data mean {q_all.mean():.3f}, "
+          f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
+
+    # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
+    lab, vec = replay_attempts(demos, cfg.task)
+    print("(a) demonstrator attempts (chunks starting in the attempt): kind | n good / n failed chunks "
+          "(attempts) | mean Q good / failed | AUC(Q good > Q failed)")
+    for j, k in enumerate(KEYS):
+        g, f = q_all[(lab[:, 0] == j) & (lab[:, 1] == 1)], q_all[(lab[:, 0] == j) & (lab[:, 1] == 0)]
+        ng_att, nf_att = (len(np.unique(lab[(lab[:, 0] == j) & (lab[:, 1] == gd), 2])) for gd in (1, 0))
+        print(f"    {k:12s} | {len(g)} / {len(f)} ({ng_att} / {nf_att}) | {g.mean() if len(g) else float('nan'):.3f} / "
+              f"{f.mean() if len(f) else float('nan'):.3f} | {auc(g, f):.3f}")
+
+    if a.rollouts:
+        policy_attempts(cfg, norm, ema, head, a.rollouts, a.seed)
+
+    # (b) Q-discrepancy and the shift's Q gain on a random subset
+    idx = torch.randperm(len(s_all))[:a.n]
+    s, x1 = s_all[idx], x_all[idx]
+    fcfg = FlowDPGConfig(cfg.alpha, cfg.eps, cfg.lambda_max, cfg.n_warmup, cfg.mu_cons, cfg.use_cons, cfg.adaptive)
+    rows = []
+    for name, actor in (("EMA (deployed)", ema),) + ((("raw (trained)", raw),) if raw is not None else ()):
+        with torch.no_grad():
+            f = flow_terms(actor, s, x1)
+            a_hat = project_clean_action(f["x_t"], f["t"], f["v_t"])
+            a_ode = sample_actions(actor, s, cfg.ode_steps, x0=torch.zeros_like(x1))
+        g = q_gradient(q_fn, s, a_hat)
+        delta = adaptive_shift(g, f["u_t"], cfg.alpha, cfg.eps, cfg.adaptive)
+        g_ode = q_gradient(q_fn, s, a_ode)
+        d_ode = adaptive_shift(g_ode, a_ode, cfg.alpha, cfg.eps, cfg.adaptive)   # ||u|| ~ ||x1 - 0|| at x0 = 0
+        with torch.no_grad():
+            q1, qh, qs = q_fn(s, x1), q_fn(s, a_hat), q_fn(s, a_hat + delta)
+            qo, qos = q_fn(s, a_ode), q_fn(s, a_ode + d_ode)
+        rows.append((name, (qh - q1).abs().mean().item(), (qs - qh).mean().item(), (qs > qh).float().mean().item(),
+                     (qo - q1).abs().mean().item(), (qos - qo).mean().item(), (qos > qo).float().mean().item(),
+                     (a_hat - x1).flatten(1).norm(dim=1).mean().item(), delta.flatten(1).norm(dim=1).mean().item()))
+    print("(b) actor | |Q(a_hat)-Q(x1)| | mean Q(a_hat+D)-Q(a_hat) | share > 0 | ODE x0=0: |Q(a)-Q(x1)| | "
+          "Q(a+D)-Q(a) | share > 0 | ||a_hat-x1|| | ||D||")
+    for r in rows:
+        print(f"    {r[0]:15s} | {r[1]:.4f} | {r[2]:+.5f} | {r[3]:.2f} | {r[4]:.4f} | {r[5]:+.5f} | {r[6]:.2f} | "
+              f"{r[7]:.3f} | {r[8]:.3f}")
+    with torch.no_grad():                          # does Q depend on the action at a fixed state?
+        s8 = s[:256].repeat_interleave(8, 0)
+        q8 = q_fn(s8, sample_actions(ema, s8, cfg.ode_steps, x0=torch.randn(len(s8), *x1.shape[1:]))).view(-1, 8)
+        adv = (q_fn(s, x1) - head.value(s)).numpy()
+    print(f"    Q's action sensitivity: std of Q over 8 ODE samples (x0 ~ N(0, I)) per state, mean over 256 states "
+          f"{q8.std(1).mean().item():.4f}; Q(s, x1) - V(s) mean {adv.mean():+.4f}, std {adv.std():.4f}")
+    print(f"    (for scale: std of Q over the data {q_all.std():.3f}; std of Q over the data's stage-3 chunks "
+          f"{q_all[ch['z'] == 3].std():.3f})")
+
+    # (c) cosine FlowDPG update vs BPTT-DPG gradient under min_i Q_phi_i, 8 batches of 64
+    actor = raw if raw is not None else ema
+    cos = [update_direction_cosine(actor, q_fn, s[i:i + 64], x1[i:i + 64], cfg.ode_steps, fcfg)
+           for i in range(0, min(len(s), 512), 64)]
+    print(f"(c) cos(FlowDPG update, BPTT-DPG gradient), {'raw' if raw is not None else 'EMA'} actor, "
+          f"{len(cos)} batches of 64: mean {np.mean(cos):+.3f}, std {np.std(cos):.3f}, min {np.min(cos):+.3f}, "
+          f"max {np.max(cos):+.3f}")
+
+    # (d) grad_a Q vs the pod-to-pocket direction on held-pod states of the insertion stages (dataset chunks)
+    sel = np.flatnonzero(np.isin(ch["z"], (3, 5)) & ~np.isnan(vec[:, 0]))
+    sel = sel[torch.randperm(len(sel))[:a.n].numpy()]
+    if len(sel):
+        g = q_gradient(q_fn, s_all[sel], x_all[sel]).numpy()              # (n, H, A), normalised actions
+        rng_ = np.maximum(norm.act_high - norm.act_low, 1e-6)
+        g_m = (g * 2 / rng_)[:, :, 5:8].sum(1) / DPOS_SCALE                 # dQ / d(commanded metres), right arm
+        v = vec[sel]
+        cs = lambda u, w: (u * w).sum(1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1) + 1e-12)
+        c3, c2 = cs(g_m, v), cs(g_m[:, :2], v[:, :2])
+        demo_m = ch["actions"][sel][:, :, 5:8].sum(1)
+        c_demo = cs(demo_m[:, :2], v[:, :2])
+        print(f"(d) held-pod chunks in insert stages (n {len(sel)}): cos(grad_a Q, pod->pocket) xyz mean "
+              f"{c3.mean():+.3f} (share > 0 {np.mean(c3 > 0):.2f}), xy mean {c2.mean():+.3f} (share > 0 "
+              f"{np.mean(c2 > 0):.2f}); for reference, cos(demo chunk's xy motion, pod->pocket xy) {c_demo.mean():+.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
