@@ -3,8 +3,9 @@ FlowDPG's shift needs?
 
     python airpods_critic_check.py runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
 
-On a fixed random subset of the run's own offline chunks (o_t, x1 = a_{t:t+H}), with the run's saved twin
-critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor and the normaliser, it prints:
+On the run's own offline chunks (o_t, x1 = a_{t:t+H}), all of them for (a), a fixed random subset of --n for
+(b)-(d), with the run's saved twin critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor, the trained
+actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
   (a) Q = min_i Q_phi_i(s, x1) on the demonstrator's insertion and pod-grasp attempts, good vs failed, and the
       ranking AUC P(Q_good > Q_failed) within each stage.  Attempts are labelled by replaying the scripted
       demonstrator (airpods_scripted.demo_script, same seeds and noise as the dataset, checked action for
@@ -14,7 +15,7 @@ critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor and the normaliser, it
   (b) Eq. (project) a_hat = x_t + (1 - t) v(x_t, t, s) at random t: |Q(s, a_hat) - Q(s, x1)|, and with
       Eq. (qgrad) g = grad_a Q(s, a_hat), Eq. (adaptive) Delta = alpha ||u_t|| g / (||g|| + eps):
       Q(s, a_hat + Delta) - Q(s, a_hat) (does the shift raise Q by the critic's own measure?), against the
-      spread of Q over the subset; also for the deployed chunk (ODE solve from x0 = 0).
+      spread of Q over the data and over 8 x0 draws per state; also for the deployed chunk (ODE from x0 = 0).
   (c) flowdpg.update_direction_cosine: the cosine between the FlowDPG update (Eq. flowdpg_grad_recap) and the
       BPTT-DPG gradient (Eq. vanilla_dpg, App. A) under q_fn = min of the twin critics, as train.py uses.
   (d) on held-pod states of the insertion stages: the cosine between grad_a Q (summed over the chunk, right
