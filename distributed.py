@@ -127,9 +127,13 @@ def gather(obj):
 def broadcast_module(module):
     """Rank 0's weights in module on every rank (SARM: trained on every rank, made identical)."""
     if WORLD.size > 1:
+        dev = torch.device("cuda", WORLD.local_rank) if dist.get_backend() == "nccl" else None   # NCCL: GPU tensors
         with torch.no_grad():
             for t in module.state_dict().values():
-                dist.broadcast(t, src=0)
+                buf = t if dev is None else t.to(dev)
+                dist.broadcast(buf, src=0)
+                if buf is not t:
+                    t.copy_(buf)
 
 
 def check_in_sync(modules, what):
