@@ -390,6 +390,12 @@ def test_tables_main_and_ablation_run_every_method(tmp_path):
         ["FlowDPG (full)", "w/o L_cons", "w/o adaptive shift", "w/o both"]
     cfgs = [json.load(open(tmp_path / "abl" / d / "s0" / "config.json")) for d in ("w_o_L_cons", "w_o_both")]
     assert (cfgs[0]["use_cons"], cfgs[0]["adaptive"], cfgs[1]["use_cons"], cfgs[1]["adaptive"]) == (False, True, False, False)
+    # --jobs 2: seeds 0 and 1 in two processes, each printing into its own log; seed 0 gives the same rows as
+    # the sequential run above (the toy's in-process rollouts make a seed's run deterministic)
+    tables.main(["--table", "ablation", "--seeds", "0", "1", "--jobs", "2", "--run-dir", str(tmp_path / "par")] + tiny)
+    seq, par = (json.load(open(tmp_path / d / "table_ablation.json"))["results"] for d in ("abl", "par"))
+    assert par[0] == seq[0] and set(par[1]) == set(seq[0]) and par[1] != par[0]
+    assert "[table ablation] seed 1: w/o both" in open(tmp_path / "par" / "s1.log").read()
 
 
 def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
@@ -404,3 +410,4 @@ def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
     checkpoints.load_ckpt(str(tmp_path / "ck.pt"), fresh)
     for p, q in zip(ag.extra["noise_actor"].parameters(), fresh.extra["noise_actor"].parameters()):
         assert torch.equal(p, q)
+
