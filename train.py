@@ -56,9 +56,9 @@ from checkpoints import Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, s
 from config import NAMES, Config, method_list, parse_args
 from data import ENVS, Normalizer, add_episodes, cat_buffers, chunk_episodes, label_rewards, sample, to_tensors
 from dit import DiTConfig, VelocityField
+from distributed import WORLD
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
                      update_direction_cosine)
-from distributed import WORLD
 from iql import CriticObjective, IQLConfig, ValueHead, update_targets
 from reports import summarize_dir, summarize_seeds, write_run_plots, write_table
 from rollouts import (RolloutWorker, disturbance_table, disturbance_table_of_run, eval_only, evaluate, make_policy,
@@ -339,7 +339,8 @@ def run_one(cfg):
                           np.concatenate([e["progress"] for e in ann]), len(spec["stage_names"]),
                           SARMConfig(steps=cfg.sarm_steps), seed=cfg.seed)
     sarm.to("cpu")
-    distributed.broadcast_module(sarm)                  # every rank labels with rank 0's SARM    logger.truncate("sarm", -1)                         # one SARM line per run, also after --resume
+    distributed.broadcast_module(sarm)                  # every rank labels with rank 0's SARM
+    logger.truncate("sarm", -1)                         # one SARM line per run, also after --resume
     logger.log("sarm", 0, sm)
     off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
 

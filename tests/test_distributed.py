@@ -129,6 +129,8 @@ def test_torchrun_toy_with_two_rollout_workers_then_resume(tmp_path):
     p = torchrun(args + ["--resume"])
     assert p.returncode == 0, p.stderr[-3000:]
     assert "[flowdpg_online] resumed at step 60/60" in p.stdout and "| FlowDPG (+online) |" in p.stdout
+    log = [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl"))]
+    assert len({(l["phase"], l["step"]) for l in log}) == len(log) and sum(l["phase"] == "sarm" for l in log) == 1
     # a 2-rank checkpoint cannot be resumed by one process
     q = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *args, "--resume"], capture_output=True,
                        text=True, timeout=300, cwd=ROOT)
