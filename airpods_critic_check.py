@@ -62,10 +62,11 @@ def load_run(run, phase):
 
 
 def replay_attempts(demos, task):
-    """Replay the demonstrator on each dataset seed (same noise, checked action for action).  Per step: the
-    attempt running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod
-    entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and a serial number of the attempt, and,
-    while the right arm holds a pod, the pod-to-pocket vector (m, world frame; NaN otherwise)."""
+    """Replay the demonstrator on each dataset seed (same noise, checked action for action).  Per step (N, 3):
+    the attempt running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod
+    entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and the
+    attempt's serial number; and (N, 3), while the right arm holds a pod, the pod-to-pocket vector (m, world
+    frame; NaN otherwise)."""
     env, labels, vecs, serial = AirPodsEnv(task=task), [], [], 0
     for e, ep in enumerate(demos):
         env.reset(seed=e)
@@ -166,18 +167,20 @@ def main(argv=None):
     q_fn = lambda s, x: head.q_min(s, x)
     with torch.no_grad():
         q_all = torch.cat([q_fn(s_all[i:i + 4096], x_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
+        adv_all = q_all - torch.cat([head.value(s_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
     print(f"run {a.run} ({a.phase}): {len(demos)} demos, {len(s_all)} chunks; Q over the data mean {q_all.mean():.3f}, "
           f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
 
     # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
     lab, vec = replay_attempts(demos, cfg.task)
     print("(a) demonstrator attempts (chunks starting in the attempt): kind | n good / n failed chunks "
-          "(attempts) | mean Q good / failed | AUC(Q good > Q failed)")
+          "(attempts) | mean Q good / failed | AUC(Q good > Q failed) | AUC of the advantage Q - V")
     for j, k in enumerate(KEYS):
-        g, f = q_all[(lab[:, 0] == j) & (lab[:, 1] == 1)], q_all[(lab[:, 0] == j) & (lab[:, 1] == 0)]
+        mg, mf = (lab[:, 0] == j) & (lab[:, 1] == 1), (lab[:, 0] == j) & (lab[:, 1] == 0)
+        g, f = q_all[mg], q_all[mf]
         ng_att, nf_att = (len(np.unique(lab[(lab[:, 0] == j) & (lab[:, 1] == gd), 2])) for gd in (1, 0))
         print(f"    {k:12s} | {len(g)} / {len(f)} ({ng_att} / {nf_att}) | {g.mean() if len(g) else float('nan'):.3f} / "
-              f"{f.mean() if len(f) else float('nan'):.3f} | {auc(g, f):.3f}")
+              f"{f.mean() if len(f) else float('nan'):.3f} | {auc(g, f):.3f} | {auc(adv_all[mg], adv_all[mf]):.3f}")
 
     if a.rollouts:
         policy_attempts(cfg, norm, ema, head, a.rollouts, a.seed)

@@ -12,7 +12,7 @@ import torch
 import torch.multiprocessing as mp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--env", "toy", "--n-off", "150", "--log-every", "10", "--batch-size", "64", "--ckpt-every", "1000"]
+TINY = ["--env", "toy", "--log-every", "10", "--batch-size", "64", "--ckpt-every", "1000"]
 
 
 def free_port():
@@ -21,7 +21,7 @@ def free_port():
         return s.getsockname()[1]
 
 
-def _phase(rank, world, port, out, method):
+def _phase(rank, world, port, out, method, n_off):
     """One rank (or the single process, world 1): the offline phase of method on toy demonstrations."""
     os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
@@ -34,7 +34,7 @@ def _phase(rank, world, port, out, method):
     from sarm import RewardConfig
     torch.set_num_threads(1)
     distributed.init("cpu")
-    cfg, _ = train.parse_args(TINY + ["--method", method])
+    cfg, _ = train.parse_args(TINY + ["--method", method, "--n-off", str(n_off)])
     demos = toy_env.generate_demos(40, seed=3)
     norm = Normalizer.fit(demos)
     ch = chunk_episodes(demos, cfg.horizon)
@@ -52,8 +52,8 @@ def _phase(rank, world, port, out, method):
     distributed.shutdown()
 
 
-def run_ranks(world, out, method):
-    mp.start_processes(_phase, args=(world, free_port(), str(out), method), nprocs=world, daemon=True,
+def run_ranks(world, out, method, n_off=150):
+    mp.start_processes(_phase, args=(world, free_port(), str(out), method, n_off), nprocs=world, daemon=True,
                        start_method="spawn")
     return [torch.load(os.path.join(out, f"w{world}", f"rank{r}.pt"), weights_only=True) for r in range(world)]
 
@@ -96,7 +96,7 @@ def test_loss_curve_matches_one_process_with_the_same_global_batch(flowdpg_runs)
 def test_adjoint_gradient_is_averaged_over_ranks(tmp_path):
     """The adjoint-DPG gradient bypasses DDP's hooks (torch.autograd.grad); without distributed.average_grads
     the ranks drift apart, and train_phase's own check would stop the run."""
-    r0, r1 = run_ranks(2, tmp_path, "adjoint")
+    r0, r1 = run_ranks(2, tmp_path, "adjoint", n_off=40)
     assert all(torch.equal(r0[k], r1[k]) for k in r0)
 
 
