@@ -85,6 +85,11 @@ def wrap(module):
     return DistributedDataParallel(module, device_ids=[dev.index] if dev.type == "cuda" else None)
 
 
+def comm_device():
+    """Where collectives take their tensors: this rank's GPU under NCCL, None (the CPU) under gloo."""
+    return torch.device("cuda", WORLD.local_rank) if dist.get_backend() == "nccl" else None
+
+
 def average_grads(grads):
     """Average a list of gradient tensors (None: skipped) over the ranks, in place; returns it."""
     if WORLD.size > 1:
@@ -100,8 +105,7 @@ def mean_metrics(m):
     if WORLD.size == 1 or not m:
         return m
     keys = sorted(m)
-    dev = "cuda" if dist.get_backend() == "nccl" else "cpu"
-    x = torch.tensor([float(m[k]) for k in keys], dtype=torch.float64, device=dev)
+    x = torch.tensor([float(m[k]) for k in keys], dtype=torch.float64, device=comm_device())
     dist.all_reduce(x, op=dist.ReduceOp.SUM)
     return dict(zip(keys, (x / WORLD.size).tolist()))
 
@@ -111,7 +115,7 @@ def share(obj):
     if WORLD.size == 1:
         return obj
     box = [obj if WORLD.rank == 0 else None]
-    dist.broadcast_object_list(box, src=0, device=torch.device("cuda", WORLD.local_rank) if dist.get_backend() == "nccl" else None)
+    dist.broadcast_object_list(box, src=0, device=comm_device())
     return box[0]
 
 
@@ -127,7 +131,7 @@ def gather(obj):
 def broadcast_module(module):
     """Rank 0's weights in module on every rank (SARM: trained on every rank, made identical)."""
     if WORLD.size > 1:
-        dev = torch.device("cuda", WORLD.local_rank) if dist.get_backend() == "nccl" else None   # NCCL: GPU tensors
+        dev = comm_device()
         with torch.no_grad():
             for t in module.state_dict().values():
                 buf = t if dev is None else t.to(dev)

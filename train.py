@@ -278,9 +278,9 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
                          "done": k == n_steps}
                 if online:
                     extra.update(deployed=deployed.state_dict(), deployed_extra=baselines.extra_state_dict(dep_extra))
-                ranks = distributed.gather({"gen": gen.get_state(), "pol_gen": pol_gen.get_state(), "rng": rng_state()})
-                if WORLD.size > 1:
-                    extra["rank_states"] = ranks
+                if WORLD.size > 1:                              # every rank's draws, for --resume under torchrun
+                    extra["rank_states"] = distributed.gather({"gen": gen.get_state(), "pol_gen": pol_gen.get_state(),
+                                                               "rng": rng_state()})
                 if WORLD.rank == 0:
                     save_ckpt(path, ag, phase, k, extra)
         if WORLD.size > 1:

@@ -410,4 +410,3 @@ def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
     checkpoints.load_ckpt(str(tmp_path / "ck.pt"), fresh)
     for p, q in zip(ag.extra["noise_actor"].parameters(), fresh.extra["noise_actor"].parameters()):
         assert torch.equal(p, q)
-
