@@ -160,7 +160,7 @@ def main(argv=None):
     cfg, norm, ema, raw, head = load_run(a.run, a.phase)
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
-    demos = ENVS["airpods"](cfg.task)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir)
+    demos = ENVS["airpods"](cfg.task)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, getattr(cfg, "demo_noise", 1.0))
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)

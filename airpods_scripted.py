@@ -48,6 +48,13 @@ class DemoNoise:
     def off(cls, **kw) -> "DemoNoise":
         return cls(**{**dict(action_std=0.0, grasp_xy_std=0.0, insert_xy_std=0.0, insert_yaw_std=0.0), **kw})
 
+    @classmethod
+    def scaled(cls, k: float) -> "DemoNoise":
+        """The default demonstrator with its four stds times k (k = 1: the default; retries unchanged)."""
+        d = cls()
+        return cls(action_std=k * d.action_std, grasp_xy_std=k * d.grasp_xy_std, insert_xy_std=k * d.insert_xy_std,
+                   insert_yaw_std=k * d.insert_yaw_std)
+
 
 def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, stats: dict | None = None):
     """Generator of actions (10,) for one episode: left arm holds/places the case, right arm does the rest.

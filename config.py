@@ -31,11 +31,13 @@ class Config:
     run_dir: str = ""             # default runs/<env>-<method>-s<seed>
     data_dir: str = "data"        # where dataset files are read from / generated into (airpods)
     task: str = "standard"        # airpods difficulty, airpods_env.TASKS (the airpods preset: "easy")
+    demo_noise: float = 1.0       # airpods: the scripted demonstrator's noise stds times this (DemoNoise.scaled)
     # flow policy (dit.py)
     horizon: int = 30             # H
     ode_steps: int = 12           # T, Euler steps at inference
     execute: int = 0              # actions of each sampled chunk executed before re-planning (0: all H)
     x0_zero: bool = False         # deployment: start the ODE solve at x0 = 0 (the mode of N(0, I)), not a draw
+    explore_x0: bool = True       # online data collection draws x0 ~ N(0, I); False: the deployment's own rule
     dit_dim: int = 1024
     dit_depth: int = 14
     dit_heads: int = 16
@@ -125,6 +127,7 @@ FLOAT_FLAGS = {
     "weight_decay": ("weight_decay >= 0", lambda x: x >= 0), "grad_clip": ("grad_clip > 0", lambda x: x > 0),
     "ema_decay": ("0 <= ema_decay < 1", lambda x: 0 <= x < 1),
     "online_lr_scale": ("online_lr_scale > 0", lambda x: x > 0),
+    "demo_noise": ("demo_noise > 0", lambda x: x > 0),
 }
 
 
@@ -181,7 +184,10 @@ def parse_args(argv=None):
                    help="cosine: actor and critic learning rates decayed to 0 over each phase (default: constant)")
     p.add_argument("--x0-zero", action=argparse.BooleanOptionalAction, default=None,
                    help="deployment: start the ODE solve at x0 = 0 instead of a draw from N(0, I) (default on for "
-                        "airpods, off for the toy); online data collection always draws x0")
+                        "airpods, off for the toy); online data collection draws x0 unless --no-explore-x0")
+    p.add_argument("--explore-x0", action=argparse.BooleanOptionalAction, default=None,
+                   help="online data collection draws x0 ~ N(0, I) (default); --no-explore-x0 collects with the "
+                        "deployment's rule (x0 = 0 under --x0-zero), so the executed chunks are the policy's own")
     p.add_argument("--async-rollouts", action=argparse.BooleanOptionalAction, default=None,
                    help="online rollouts in a separate worker process (default on for airpods, off for the toy; "
                         "async runs are not reproducible bit for bit). The worker ends with the learner: on Ctrl-C "
@@ -211,6 +217,8 @@ def parse_args(argv=None):
         p.error(f"--device {cfg.device} requested but CUDA is not available here")
     if cfg.horizon <= 0 or cfg.batch_size < 2 or cfg.dit_dim % cfg.dit_heads:
         p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
+    if cfg.env == "toy" and cfg.demo_noise != 1.0:
+        p.error("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
     if cfg.execute > cfg.horizon:
         p.error(f"--execute {cfg.execute} is longer than the chunk (horizon {cfg.horizon})")
     if a.disturbance and not a.eval_only:

@@ -6,6 +6,7 @@ a (N, H, A), normalised action chunks in [-1, 1]; r (N,), Eq. (chunkreward); don
 (N,), the progress at o_t and o_{t+H} that r was computed from.
 """
 import dataclasses
+import json
 import os
 from dataclasses import dataclass
 
@@ -37,21 +38,28 @@ def stage_time_progress(stage, n_stages):
     return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
 
 
-def airpods_demo_episodes(n, seed, data_dir="data", task="standard"):
+def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0):
     """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
-    seed) of the given task difficulty, generated first if absent.  The file stores the observation before each
-    action, so an episode's final observation is taken to be its last stored one (its stage label is the final
-    stage)."""
-    name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}")
+    seed) of the given task difficulty, by the scripted demonstrator with its noise stds times `noise`
+    (airpods_scripted.DemoNoise.scaled), generated first if absent.  The file stores the observation before
+    each action, so an episode's final observation is taken to be its last stored one (its stage label is the
+    final stage)."""
+    name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
+        ("" if noise == 1.0 else f"_noise{noise:g}")
     path = os.path.join(data_dir, name + ".npz")
+    want = airpods_demos.DemoNoise.scaled(noise)
     if not os.path.exists(path):
-        print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task)")
-        airpods_demos.generate_dataset(path, episodes=n, seed0=0, task=task)
+        print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task, noise x{noise:g})")
+        airpods_demos.generate_dataset(path, episodes=n, seed0=0, noise=want, task=task)
     d = airpods_demos.load_dataset(path)
     made_for = d["meta"].get("task", dataclasses.asdict(airpods_env.TASKS["standard"]))
     if made_for != dataclasses.asdict(airpods_env.get_task(task)):
         raise ValueError(f"{path} was generated for another task difficulty ({made_for}); delete it or pass "
                          f"another --data-dir")
+    want_json = json.loads(json.dumps(dataclasses.asdict(want)))        # tuples as the file stores them: lists
+    if d["meta"].get("noise", want_json) != want_json:
+        raise ValueError(f"{path} was generated with another demonstrator noise ({d['meta']['noise']}); delete it "
+                         f"or pass another --data-dir")
     eps = []
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
@@ -64,7 +72,7 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard"):
 
 def airpods_spec(task):
     A = airpods_env
-    return dict(make=lambda: A.AirPodsEnv(task=task), demos=lambda n, seed, data_dir: airpods_demo_episodes(n, seed, data_dir, task),
+    return dict(make=lambda: A.AirPodsEnv(task=task), demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
                 make_disturbed=lambda name: A.AirPodsEnv(disturbance=name, task=task),
@@ -74,8 +82,14 @@ def airpods_spec(task):
 def toy_spec(task):
     if task != "standard":
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
-    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir: toy_env.generate_demos(n, seed),
+    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir, noise=1.0: toy_demos(n, seed, noise),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)
+
+
+def toy_demos(n, seed, noise=1.0):
+    if noise != 1.0:
+        raise ValueError("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
+    return toy_env.generate_demos(n, seed)
 
 
 ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task)

@@ -27,13 +27,14 @@ def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
     """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve of actor (no critic at inference),
     or by sampler(s, x0) where given (a baseline's policy, train.chunk_sampler); only the chunk's first
     cfg.execute actions are returned (receding horizon; 0 = the whole chunk).  cfg.x0_zero starts every solve
-    at x0 = 0 at deployment; explore=True (the online phase's data collection) always draws x0 ~ N(0, I)."""
+    at x0 = 0 at deployment; explore=True (the online phase's data collection) draws x0 ~ N(0, I) unless
+    cfg.explore_x0 is False, which keeps the deployment's rule."""
     sampler = sampler or (lambda s, x0: sample_actions(actor, s, cfg.ode_steps, x0=x0))
 
     def act(obs):
         s = torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=cfg.device)
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
-        if getattr(cfg, "x0_zero", False) and not explore:   # still a pure ODE solve, from the noise's mean
+        if getattr(cfg, "x0_zero", False) and not (explore and getattr(cfg, "explore_x0", True)):  # still an ODE solve
             x0 = torch.zeros_like(x0)
         return norm.unact(sampler(s, x0).cpu().numpy())[:, :cfg.execute or cfg.horizon]
     return act

@@ -75,6 +75,22 @@ def test_easy_dataset_replays_on_its_own_task(tmp_path):
     np.testing.assert_allclose(D.replay_episode(data, 0), data["obs"], atol=1e-5)
 
 
+def test_demo_noise_scales_the_demonstrator_and_is_checked_on_load(tmp_path):
+    import data
+    k, d = 3.0, S.DemoNoise()
+    n3 = S.DemoNoise.scaled(k)
+    assert (n3.action_std, n3.grasp_xy_std, n3.insert_xy_std, n3.insert_yaw_std) == \
+        (k * d.action_std, k * d.grasp_xy_std, k * d.insert_xy_std, k * d.insert_yaw_std)
+    assert n3.max_retries == d.max_retries and S.DemoNoise.scaled(1.0) == d
+    eps = data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", noise=k)       # generated, then loaded
+    assert os.path.exists(tmp_path / "airpods_demos_easy_n1_noise3.npz") and len(eps) == 1
+    meta = D.load_dataset(str(tmp_path / "airpods_demos_easy_n1_noise3.npz"))["meta"]
+    assert meta["noise"]["insert_xy_std"] == pytest.approx(k * d.insert_xy_std)
+    os.rename(tmp_path / "airpods_demos_easy_n1_noise3.npz", tmp_path / "airpods_demos_easy_n1.npz")
+    with pytest.raises(ValueError, match="another demonstrator noise"):            # a file under the wrong name
+        data.airpods_demo_episodes(1, 0, str(tmp_path), "easy")
+
+
 def test_evaluate_policy_protocol():
     r = S.evaluate_policy(S.scripted_policy(S.DemoNoise.off()), n_seeds=2, seed0=11, disturbance="reopen")
     assert r["n"] == 2 and r["overall"] == 1.0 and r["disturbance_fired"] == 1.0

@@ -82,3 +82,14 @@ def test_x0_zero_deployment_is_deterministic():
     b1 = make_policy(ag.actor, norm, noisy, torch.Generator().manual_seed(1))(obs)
     b2 = make_policy(ag.actor, norm, noisy, torch.Generator().manual_seed(2))(obs)
     assert not np.array_equal(b1, b2)
+
+
+@pytest.mark.parametrize("explore_x0", [True, False])
+def test_online_collection_draws_x0_unless_no_explore_x0(explore_x0):
+    cfg, ag, _ = _toy_agent(["--x0-zero", "--explore-x0" if explore_x0 else "--no-explore-x0"])
+    norm = Normalizer(np.zeros(5, np.float32), np.ones(5, np.float32), -np.ones(2, np.float32), np.ones(2, np.float32))
+    obs = np.random.default_rng(0).uniform(-1, 1, (4, 5)).astype(np.float32)
+    a1, a2 = (make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(i), explore=True)(obs) for i in (1, 2))
+    deployed = make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(3))(obs)
+    assert np.array_equal(a1, a2) == (not explore_x0)      # a draw each time, or the deployment's x0 = 0 solve
+    assert np.array_equal(a1, deployed) == (not explore_x0)
