@@ -61,8 +61,8 @@ def load_run(run, phase):
     return cfg, norm, actor.eval(), raw, head.eval()
 
 
-def replay_attempts(demos, task):
-    """Replay the demonstrator on each dataset seed (same noise, checked action for action).  Per step (N, 3):
+def replay_attempts(demos, task, noise=1.0):
+    """Replay the demonstrator on each dataset seed (same noise, DemoNoise.scaled(noise), checked action for action).  Per step (N, 3):
     the attempt running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod
     entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and the
     attempt's serial number; and (N, 3), while the right arm holds a pod, the pod-to-pocket vector (m, world
@@ -72,7 +72,7 @@ def replay_attempts(demos, task):
         env.reset(seed=e)
         stats, seg, held, ok, vec = {}, [], [], [], []
         last, prev = None, {}
-        for i, a in enumerate(demo_script(env, DemoNoise(), np.random.default_rng([e, 12345]), stats)):
+        for i, a in enumerate(demo_script(env, DemoNoise.scaled(noise), np.random.default_rng([e, 12345]), stats)):
             a = a.astype(np.float32)
             if i >= len(ep["actions"]) or not np.array_equal(a, ep["actions"][i]):
                 raise ValueError(f"replay of demonstration {e} departs from the dataset at step {i}: regenerate it")
@@ -172,7 +172,7 @@ def main(argv=None):
           f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
 
     # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
-    lab, vec = replay_attempts(demos, cfg.task)
+    lab, vec = replay_attempts(demos, cfg.task, getattr(cfg, "demo_noise", 1.0))
     print("(a) demonstrator attempts (chunks starting in the attempt): kind | n good / n failed chunks "
           "(attempts) | mean Q good / failed | AUC(Q good > Q failed) | AUC of the advantage Q - V")
     for j, k in enumerate(KEYS):
