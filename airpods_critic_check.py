@@ -62,11 +62,11 @@ def load_run(run, phase):
 
 
 def replay_attempts(demos, task, noise=1.0):
-    """Replay the demonstrator on each dataset seed (same noise, DemoNoise.scaled(noise), checked action for action).  Per step (N, 3):
-    the attempt running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod
-    entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and the
-    attempt's serial number; and (N, 3), while the right arm holds a pod, the pod-to-pocket vector (m, world
-    frame; NaN otherwise)."""
+    """Replay the demonstrator on each dataset seed (same noise, DemoNoise.scaled(noise), checked action for
+    action).  Per step (N, 3): the attempt running (index into KEYS, -1 for other sub-tasks), whether it was
+    good (insertion: the pod entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the
+    attempt's end) and the attempt's serial number; and (N, 3), while the right arm holds a pod, the
+    pod-to-pocket vector (m, world frame; NaN otherwise)."""
     env, labels, vecs, serial = AirPodsEnv(task=task), [], [], 0
     for e, ep in enumerate(demos):
         env.reset(seed=e)

@@ -72,7 +72,8 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0):
 
 def airpods_spec(task):
     A = airpods_env
-    return dict(make=lambda: A.AirPodsEnv(task=task), demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise),
+    return dict(make=lambda: A.AirPodsEnv(task=task),
+                demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
                 make_disturbed=lambda name: A.AirPodsEnv(disturbance=name, task=task),
