@@ -160,7 +160,7 @@ def main(argv=None):
     cfg, norm, ema, raw, head = load_run(a.run, a.phase)
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
-    demos = ENVS["airpods"](cfg.task)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, getattr(cfg, "demo_noise", 1.0))
+    demos = ENVS["airpods"](cfg.task)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)
@@ -172,7 +172,7 @@ def main(argv=None):
           f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
 
     # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
-    lab, vec = replay_attempts(demos, cfg.task, getattr(cfg, "demo_noise", 1.0))
+    lab, vec = replay_attempts(demos, cfg.task, cfg.demo_noise)
     print("(a) demonstrator attempts (chunks starting in the attempt): kind | n good / n failed chunks "
           "(attempts) | mean Q good / failed | AUC(Q good > Q failed) | AUC of the advantage Q - V")
     for j, k in enumerate(KEYS):

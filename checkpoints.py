@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from baselines import METHODS as BASELINES, extra_state_dict, load_extra_state
+from config import Config
 from data import Normalizer
 from dit import DiTConfig, VelocityField
 
@@ -129,7 +130,8 @@ def load_policy(path):
     """A saved policy_<phase>.pt -> (its run's config, as a namespace, on the CPU; Normalizer; actor in eval mode)."""
     st = safe_load(path, "saved policy")
     try:
-        saved = SimpleNamespace(**st["config"])
+        # a field newer than the saved run counts as its default (the rule of open_run_dir)
+        saved = SimpleNamespace(**{**dataclasses.asdict(Config()), **st["config"]})
         norm = Normalizer(**{k: v.numpy() for k, v in st["normalizer"].items()})
     except Exception as e:
         raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})") from None

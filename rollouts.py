@@ -34,7 +34,7 @@ def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
     def act(obs):
         s = torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=cfg.device)
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
-        if getattr(cfg, "x0_zero", False) and not (explore and getattr(cfg, "explore_x0", True)):  # still an ODE solve
+        if cfg.x0_zero and not (explore and cfg.explore_x0):   # still a pure ODE solve, from the noise's mean
             x0 = torch.zeros_like(x0)
         return norm.unact(sampler(s, x0).cpu().numpy())[:, :cfg.execute or cfg.horizon]
     return act
@@ -117,7 +117,7 @@ def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     eval_<phase>[_<disturbance>][_x0zero].* next to it.  n_episodes None: the saved run's eval_episodes;
     x0_zero True / False: sample every chunk from x0 = 0 / from x0 ~ N(0, I); None: as the saved run did."""
     cfg, norm, actor = load_policy(path)
-    cfg.x0_zero = getattr(cfg, "x0_zero", False) if x0_zero is None else x0_zero
+    cfg.x0_zero = cfg.x0_zero if x0_zero is None else x0_zero
     n_episodes = n_episodes or cfg.eval_episodes
     spec = ENVS[cfg.env](cfg.task)
     if disturbance:
