@@ -12,6 +12,7 @@ import torch
 
 import checkpoints
 import data
+import deploy_check
 import rollouts
 import train
 
@@ -55,6 +56,14 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     again = train.main(["--eval-only", os.path.join(run, "policy_flowdpg_online.pt")])
     assert again["flowdpg_online"] == pytest.approx(results["FlowDPG (+online)"])
     assert os.path.exists(os.path.join(run, "eval_flowdpg_online.md"))
+    # deploy_check.py with the run's own T, execute and x0 scale (the toy draws x0 ~ N(0, I)) is that evaluation
+    cfg = json.load(open(os.path.join(run, "config.json")))
+    same = deploy_check.run_setting(os.path.join(run, "policy_flowdpg_online.pt"), 3, 0, cfg["ode_steps"],
+                                    cfg["execute"], 1.0)
+    assert same == pytest.approx(results["FlowDPG (+online)"])
+    for bad_setting in ("8-5", "0:0:0", f"8:{cfg['horizon'] + 1}:0", "8:0:-1"):
+        with pytest.raises(SystemExit, match="deploy_check: setting"):
+            deploy_check.parse_setting(bad_setting, cfg["horizon"])
     bad = os.path.join(run, "corrupt.pt")
     open(bad, "wb").write(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a saved policy"):

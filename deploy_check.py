@@ -1,0 +1,74 @@
+"""Deployment settings of a saved flow policy (issue 9, step 1): re-evaluate it with other ODE steps T, another
+executed length, or another starting noise scale, without retraining.
+
+    python deploy_check.py runs/RUN/policy_bc_offline.pt --episodes 50 --settings 8:5:0 16:5:0 8:3:0 8:5:0.5
+
+Each setting is T:EXECUTE:SIGMA.  The chunk is still a pure ODE solve (dit.sample_actions, T Euler steps, no
+critic) started from x0 = SIGMA * z, z ~ N(0, I): SIGMA 0 is the airpods preset's rule (--x0-zero), SIGMA 1
+the training noise, values in between a lower sampling temperature.  EXECUTE is how many of the chunk's H
+actions run before re-planning (0 = all H).  The evaluation is rollouts.evaluate, the paper's protocol, on
+the episodes the run itself was evaluated on (seed = the run's training seed unless --seed is given), so
+setting T:EXECUTE:0 with the run's own T and execute reproduces its table (for x0-zero runs), and the
+settings are compared on the same episodes.
+"""
+import argparse
+import os
+import time
+
+import torch
+
+import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from checkpoints import load_policy
+from data import ENVS
+from dit import sample_actions
+from rollouts import evaluate, make_policy
+
+
+def parse_setting(text, horizon):
+    """'T:EXECUTE:SIGMA' -> (T, execute, sigma), checked against the policy's chunk length."""
+    try:
+        T, ex, sigma = text.split(":")
+        T, ex, sigma = int(T), int(ex), float(sigma)
+    except ValueError:
+        raise SystemExit(f"deploy_check: setting {text!r} is not T:EXECUTE:SIGMA (e.g. 8:5:0)")
+    if T <= 0 or not 0 <= ex <= horizon or not sigma >= 0:
+        raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, SIGMA >= 0")
+    return T, ex, sigma
+
+
+def run_setting(path, n, seed, T, ex, sigma):
+    cfg, norm, actor = load_policy(path)                # a fresh copy per setting: nothing carries over
+    cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
+    sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * z)
+    seed = cfg.seed if seed is None else seed
+    res, _ = evaluate(ENVS[cfg.env](cfg.task), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
+                      n, seed)
+    return res
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("policy", help="a saved policy_<phase>.pt (flow methods)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's training seed)")
+    p.add_argument("--settings", nargs="+", default=["8:5:0"], metavar="T:EXECUTE:SIGMA")
+    a = p.parse_args(argv)
+    if a.episodes <= 0:
+        p.error("--episodes must be positive")
+    if not os.path.isfile(a.policy):
+        p.error(f"{a.policy} not found: pass a saved policy_<phase>.pt of a finished run")
+    cfg, _, _ = load_policy(a.policy)                   # clear errors for a missing or corrupt file, first
+    settings = [parse_setting(s, cfg.horizon) for s in a.settings]
+    print(f"{a.policy}: {cfg.env} ({cfg.task}), trained with T {cfg.ode_steps}, execute {cfg.execute} of H "
+          f"{cfg.horizon}, x0_zero {cfg.x0_zero}; {a.episodes} episodes")
+    print("  T  execute  sigma  Overall    Avg  per stage")
+    for T, ex, sigma in settings:
+        t0 = time.time()
+        res = run_setting(a.policy, a.episodes, a.seed, T, ex, sigma)
+        stages = " / ".join(f"{100 * res[k]:.0f}" for k in res if k.startswith("stage/"))
+        print(f"{T:3d}  {ex:7d}  {sigma:5.2f}  {100 * res['success']:6.0f}%  {100 * res['avg']:4.0f}%  {stages}"
+              f"  ({time.time() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
