@@ -12,6 +12,7 @@ setting T:EXECUTE:0 with the run's own T and execute reproduces its table (for x
 settings are compared on the same episodes.
 """
 import argparse
+import math
 import os
 import time
 
@@ -31,8 +32,8 @@ def parse_setting(text, horizon):
         T, ex, sigma = int(T), int(ex), float(sigma)
     except ValueError:
         raise SystemExit(f"deploy_check: setting {text!r} is not T:EXECUTE:SIGMA (e.g. 8:5:0)")
-    if T <= 0 or not 0 <= ex <= horizon or not sigma >= 0:
-        raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, SIGMA >= 0")
+    if T <= 0 or not 0 <= ex <= horizon or not 0 <= sigma < math.inf:
+        raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, finite SIGMA >= 0")
     return T, ex, sigma
 
 
