@@ -58,7 +58,10 @@ def main(argv=None):
         p.error("--episodes must be positive")
     if not os.path.isfile(a.policy):
         p.error(f"{a.policy} not found: pass a saved policy_<phase>.pt of a finished run")
-    cfg, _, _ = load_policy(a.policy)                   # clear errors for a missing or corrupt file, first
+    try:
+        cfg, _, _ = load_policy(a.policy)               # a corrupt or unsafe file: one line, before any work
+    except ValueError as e:
+        p.error(str(e))
     settings = [parse_setting(s, cfg.horizon) for s in a.settings]
     print(f"{a.policy}: {cfg.env} ({cfg.task}), trained with T {cfg.ode_steps}, execute {cfg.execute} of H "
           f"{cfg.horizon}, x0_zero {cfg.x0_zero}; {a.episodes} episodes")
