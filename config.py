@@ -102,13 +102,15 @@ PRESETS = {
                 rollout_every=50, rollout_episodes=8, sarm_steps=1500),
     # CPU preset for AirPods (issue 4), on the easy task (airpods_env.TASKS): the toy's networks, H = 10 steps
     # (1 s at 10 Hz) of which the first 5 are executed before re-planning (open-loop chunks of 10 roughly halved
-    # the grasp rate), 12,000 offline steps for BC and for FlowDPG (4,000 left BC at a third of the case grasps;
-    # 12,000 doubled that); alpha, lambda_max: below (issue 4 set alpha 0.1: at the toy's 0.25 the shift,
+    # the grasp rate), 24,000 offline steps for BC and for FlowDPG (4,000 left BC at a third of the case grasps;
+    # 12,000 doubled that; issue 9: 24,000 took BC from 50.0 +- 12.5 % to 66.0 +- 8.0 % Overall over 3 seeds,
+    # level with the MSE regressor's 66 %), 50 evaluation episodes (25 left a standard error of 10 points);
+    # alpha, lambda_max: below (issue 4 set alpha 0.1: at the toy's 0.25 the shift,
     # ~1.2 alpha per normalised action dimension, is a few mm per step and FlowDPG lost most pod grasps)
     "airpods": dict(threads=1, horizon=10, execute=5, ode_steps=8, dit_dim=64, dit_depth=2, dit_heads=4,
                     critic_hidden=256, batch_size=128, lr_actor=1e-3, lr_critic=1e-3, n_warmup=300,
-                    n_off=12_000, n_on=3000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100,
-                    eval_episodes=25, sarm_steps=1500, async_rollouts=True, task="easy",
+                    n_off=24_000, n_on=3000, n_sync=500, rollout_every=100, rollout_episodes=4, n_demos=100,
+                    eval_episodes=50, sarm_steps=1500, async_rollouts=True, task="easy",
                     # issue 9: EMA 0.999 of the actor's weights took BC from 0 % to 28 % Overall, and x0 = 0 at
                     # deployment to 48 / 68 / 48 % over seeds 0-2; FlowDPG offline (seed 0, x0 = 0) made 0 % at
                     # alpha 0.1, 28 % at 0.01 and 36 % at 0.01 with lambda_max 0.2 (AIRPODS_NOTES.md, "Issue 9")

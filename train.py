@@ -198,7 +198,10 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
     (and, for a baseline, dep_extra a copy of its modules) that the rollouts run."""
     online, dep_extra = deployed is not None, copy.deepcopy(ag.extra)
     path = os.path.join(run, f"ckpt_{phase}.pt")
-    gen = torch.Generator().manual_seed(cfg.seed * 7919 + len(phase) + 1_000_003 * WORLD.rank)  # mini-batch draws
+    # mini-batch draws: one stream per phase kind, the same for every method, so that methods compare paired
+    # (FlowDPG with lambda_max = 0 is then BC, step for step). 10 and 9 are len("bc_offline") and
+    # len("bc_online"): BC's offline stream is the one it drew when streams were seeded by phase name.
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + (9 if online else 10) + 1_000_003 * WORLD.rank)
     pol_gen = torch.Generator().manual_seed(cfg.seed * 31 + 1)                 # x0 of the in-process rollouts
     on_buf, k0, n_eps = None, 0, 0
     if cfg.resume and os.path.exists(path):
@@ -259,9 +262,11 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
                 for w in workers:
                     w.sync(deployed)
             if cfg.env == "toy" and ag.method in ("flowdpg", "bptt", "adjoint") and k % cfg.diag_every == 0 and WORLD.rank == 0:
-                n = min(64, cfg.batch_size)
+                n, dg = min(64, cfg.batch_size), torch.Generator().manual_seed(cfg.seed * 131 + k)  # own draws:
+                x0 = torch.randn(b["a"][:n].shape, generator=dg).to(b["a"].device)   # the diagnostic leaves
+                t = torch.rand(n, generator=dg).to(b["a"].device)                     # training's RNG alone
                 c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
-                                            cfg.ode_steps, flowdpg_cfg(cfg))
+                                            cfg.ode_steps, flowdpg_cfg(cfg), x0, t)
                 m["diag/cos_flowdpg_bptt"] = c
                 diag_cos.append(c)
             if log_step:

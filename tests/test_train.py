@@ -72,6 +72,27 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
         train.main(["--eval-only", os.path.join(run, "policy_bc_offline.pt"), "--disturbance", "regrasp"])
 
 
+def test_methods_draw_one_batch_stream(tmp_path):
+    """Paired comparison: every method draws the same mini-batches (and BC's x0, t), so FlowDPG with
+    lambda_max = 0 trains the same actor as BC, bit for bit (its critic and the toy's cosine diagnostic, which
+    run beside it, draw nothing from training's streams); with lambda_max > 0 it does not."""
+    weights = {}
+    for lam in ("0", "0.5"):
+        run = str(tmp_path / f"lam{lam}")
+        train.main(TINY + ["--method", "bc,flowdpg", "--lambda-max", lam, "--n-on", "0", "--run-dir", run])
+        rows = read_metrics(run)
+        assert any("diag/cos_flowdpg_bptt" in r for r in rows if r["phase"] == "flowdpg_offline")
+        weights[lam] = [torch.load(os.path.join(run, f"ckpt_{m}_offline.pt"), weights_only=True)["actor"]
+                        for m in ("bc", "flowdpg")]
+    bc, fd0 = weights["0"]
+    assert bc.keys() == fd0.keys()
+    for key in bc:
+        assert torch.equal(bc[key], fd0[key]), key
+    bc_again, fd5 = weights["0.5"]
+    assert all(torch.equal(bc[key], bc_again[key]) for key in bc)         # BC's run does not depend on lambda
+    assert max((bc[key] - fd5[key]).abs().max().item() for key in bc) > 1e-4
+
+
 def test_kill_and_resume_loses_nothing(tmp_path):
     run = str(tmp_path / "run")
     args = [sys.executable, "train.py"] + TINY + ["--n-off", "400", "--ckpt-every", "50", "--run-dir", run]
