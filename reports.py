@@ -192,6 +192,20 @@ def write_table(results, spec, run, caption, stem="results"):
         json.dump(results, open(os.path.join(run, f"{stem}.json"), "w"), indent=2)
 
 
+def paired_table(all_results, seeds):
+    """Overall per seed, and each method's paired difference from the first row (the base, BC) seed by seed:
+    every method draws the same mini-batch stream and evaluation episodes (train.train_phase), so the
+    difference is paired and its spread is the spread that a claim "above BC" must beat."""
+    names = list(all_results[0])
+    pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
+    ms = lambda x, sign="": f"{x.mean():{sign}.1f} ± {x.std(ddof=1):.1f}"            # two or more seeds
+    rows = [[n, " / ".join(f"{v:.0f}" for v in pct[n]), ms(pct[n]),
+             "" if i == 0 else " / ".join(f"{d:+.0f}" for d in pct[n] - pct[names[0]]),
+             "" if i == 0 else ms(pct[n] - pct[names[0]], "+")] for i, n in enumerate(names)]
+    return (f"Overall per seed {seeds} (%), and the paired difference from {names[0]}, seed by seed\n\n" +
+            markdown_table(["method", "Overall per seed", "mean ± std", f"− {names[0]} per seed", "mean ± std"], rows))
+
+
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None, title=""):
     """Mean +- sample std over seeds, one row per method (the README table); with each seed's
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
@@ -212,6 +226,8 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
         rows.append(cells)
     text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each"
             f"\n\n{markdown_table(head, rows)}")
+    if len(all_results) > 1:
+        text += "\n\n" + paired_table(all_results, seeds)
     dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]

@@ -13,6 +13,7 @@ import torch
 import checkpoints
 import data
 import deploy_check
+import reports
 import rollouts
 import train
 
@@ -91,6 +92,17 @@ def test_methods_draw_one_batch_stream(tmp_path):
     bc_again, fd5 = weights["0.5"]
     assert all(torch.equal(bc[key], bc_again[key]) for key in bc)         # BC's run does not depend on lambda
     assert max((bc[key] - fd5[key]).abs().max().item() for key in bc) > 1e-4
+
+
+def test_seed_summary_prints_the_paired_difference(tmp_path):
+    spec = data.ENVS["toy"]("standard")
+    res = lambda bc, fd: {name: {**{f"stage/{n}": x for n in spec["stage_names"]}, "success": x, "avg": x,
+                                 "return": 0.0} for name, x in (("BC", bc), ("FlowDPG (offline)", fd))}
+    text = reports.summarize_seeds([res(0.66, 0.66), res(0.74, 0.72), res(0.58, 0.72)], spec, str(tmp_path),
+                                   [0, 1, 2], 50)
+    assert "| BC | 66 / 74 / 58 | 66.0 ± 8.0 |  |  |" in text
+    assert "| FlowDPG (offline) | 66 / 72 / 72 | 70.0 ± 3.5 | +0 / -2 / +14 | +4.0 ± 8.7 |" in text
+    assert open(tmp_path / "summary.md").read().strip() == text.strip()
 
 
 def test_kill_and_resume_loses_nothing(tmp_path):
