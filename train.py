@@ -262,7 +262,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
                 for w in workers:
                     w.sync(deployed)
             if cfg.env == "toy" and ag.method in ("flowdpg", "bptt", "adjoint") and k % cfg.diag_every == 0 and WORLD.rank == 0:
-                n, dg = min(64, cfg.batch_size), torch.Generator().manual_seed(cfg.seed * 131 + k)  # own draws:
+                n, dg = min(64, len(b["s"])), torch.Generator().manual_seed(cfg.seed * 131 + k)  # own draws:
                 x0 = torch.randn(b["a"][:n].shape, generator=dg).to(b["a"].device)   # the diagnostic leaves
                 t = torch.rand(n, generator=dg).to(b["a"].device)                     # training's RNG alone
                 c = update_direction_cosine(ag.actor, lambda s, a: ag.head.q_min(s, a), b["s"][:n], b["a"][:n],
