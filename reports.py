@@ -193,15 +193,18 @@ def write_table(results, spec, run, caption, stem="results"):
 
 
 def paired_table(all_results, seeds):
-    """Overall per seed, and each method's paired difference from the first row (the base, BC) seed by seed:
-    every method draws the same mini-batch stream and evaluation episodes (train.train_phase), so the
-    difference is paired and its spread is the spread that a claim "above BC" must beat."""
+    """Overall per seed, and each method's difference from the first row (BC; a table's full method) seed by
+    seed. Every method of a seed draws the same mini-batch stream (train.train_phase) and is evaluated on the
+    same episodes (rollouts.evaluate), so the difference is paired: its spread is what a claim "above the first
+    row" must beat.  Needs two or more seeds."""
     names = list(all_results[0])
     pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
-    ms = lambda x, sign="": f"{x.mean():{sign}.1f} ± {x.std(ddof=1):.1f}"            # two or more seeds
-    rows = [[n, " / ".join(f"{v:.0f}" for v in pct[n]), ms(pct[n]),
-             "" if i == 0 else " / ".join(f"{d:+.0f}" for d in pct[n] - pct[names[0]]),
-             "" if i == 0 else ms(pct[n] - pct[names[0]], "+")] for i, n in enumerate(names)]
+    ms = lambda x, sign="": f"{x.mean():{sign}.1f} ± {x.std(ddof=1):.1f}"
+    rows = []
+    for i, n in enumerate(names):
+        d = pct[n] - pct[names[0]]
+        rows.append([n, " / ".join(f"{v:.0f}" for v in pct[n]), ms(pct[n]),
+                     "" if i == 0 else " / ".join(f"{x:+.0f}" for x in d), "" if i == 0 else ms(d, "+")])
     return (f"Overall per seed {seeds} (%), and the paired difference from {names[0]}, seed by seed\n\n" +
             markdown_table(["method", "Overall per seed", "mean ± std", f"− {names[0]} per seed", "mean ± std"], rows))
 
