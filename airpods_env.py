@@ -34,6 +34,9 @@ Observation, state mode (default): float32 (48,), layout OBS_LAYOUT (the privile
     [13:26] right arm: same
     [26:34] case: pos of the case frame origin (bottom centre) (3), quat wxyz with w >= 0 (4), lid angle rad (1)
     [34:41] R pod: pos (3), quat (4)          [41:48] L pod: pos (3), quat (4)
+  Relative mode (obs_mode="relative"): float32 (97,), the 48 above and then relative_features(state) (49,):
+  hand-to-object offsets and yaws, each pod's offset from its seat in the case frame, the case against the place
+  pad, all computed from the 48 numbers (a pure function, so a dataset of states gets them without a re-run).
   Pixel mode (obs_mode="pixels"): dict {"state": proprio (26,) float32 = [0:26] above,
   "front", "wrist_left", "wrist_right": uint8 (S, S, 3)}, rendered offscreen (MUJOCO_GL=egl); its
   observation_space is a gymnasium.spaces.Dict of those Boxes. The state Boxes are (-inf, inf): object
@@ -217,6 +220,8 @@ OBS_LAYOUT = {
 }
 OBS_DIM = 48
 PROPRIO_DIM = 26
+OBS_MODES = ("state", "relative", "pixels")
+REL_DIM = 49            # relative_features(obs).shape[-1]; obs_mode "relative" observes OBS_DIM + REL_DIM
 ENV_IDS = {"flowdpg/AirPods-v0": "standard", "flowdpg/AirPodsEasy-v0": "easy"}  # Gymnasium id -> task
 
 
@@ -248,6 +253,57 @@ def mat_yaw(R: np.ndarray) -> float:
 def nearest_mod_pi(target: float, ref: float) -> float:
     """The angle congruent to `target` modulo pi that is closest to `ref` (grippers/pods are pi-symmetric)."""
     return ref + float(wrap(2 * (target - ref)) / 2)
+
+
+def quat_mat(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z), MuJoCo's order -> (..., 3, 3) rotation matrices."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*w.shape, 3, 3)
+
+
+def relative_features(obs: np.ndarray) -> np.ndarray:
+    """Object-relative features (..., REL_DIM) of state observations (..., OBS_DIM), computed from the
+    observation alone with the scene's fixed geometry (the sites of build_mjcf), as robosuite's object
+    observations are.  The observation mode "relative" appends them; issue 9 measured that they lift a plain
+    regressor on the standard task from 38 % to 63 % (600 demonstrations).  Per arm (left, right): the pinch
+    point minus the case grasp site, the lid tab and each pod's grasp site (4 x 3); per pod (R, L): its offset
+    from its seat in the case frame (3) and its yaw relative to the case as sin/cos of twice the angle (2: the
+    pods and pockets are pi-symmetric); the case's position relative to the place pad (3); per arm, the hand's
+    yaw relative to the case and to each pod, sin/cos of twice the angle (3 x 2: the gripper is pi-symmetric).
+    24 + 10 + 3 + 12 = 49 numbers."""
+    o = np.asarray(obs, np.float64)
+    if o.shape[-1] != OBS_DIM:
+        raise ValueError(f"relative_features expects state observations (..., {OBS_DIM}), got {o.shape}")
+    L = OBS_LAYOUT
+    col = lambda k: o[..., L[k][0]:L[k][1]]
+    cp, Rc = col("case_pos"), quat_mat(col("case_quat"))
+    world = lambda R, p, local: p + np.einsum("...ij,...j->...i", R, np.broadcast_to(local, p.shape))
+    th = col("lid_angle")[..., 0]
+    c, s = np.cos(th), np.sin(th)                                        # lid frame: rotx(-theta) about HINGE
+    tab_local = np.stack([np.full_like(th, TAB[0]), HINGE[1] + c * TAB[1] + s * TAB[2],
+                          HINGE[2] - s * TAB[1] + c * TAB[2]], -1)
+    sites = [world(Rc, cp, np.array([CASE_GRASP_X, 0.0, CASE_H / 2])), world(Rc, cp, tab_local)]
+    Rp = {k: quat_mat(col(f"pod_{k}_quat")) for k in ("R", "L")}
+    sites += [world(Rp[k], col(f"pod_{k}_pos"), np.array([0.0, 0.0, 0.01])) for k in ("R", "L")]
+    yaw = lambda R: np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    out = []
+    for arm in ARMS:
+        out += [col(f"{arm}_pinch_pos") - p for p in sites]
+    for k in ("R", "L"):
+        rel = np.einsum("...ji,...j->...i", Rc, col(f"pod_{k}_pos") - cp)      # Rc^T (p - c): the case frame
+        out += [rel - np.array([SLOT_X[k], 0.0, CASE_FLOOR + POD_HALF[2]])]
+        d = 2 * (yaw(Rp[k]) - yaw(Rc))
+        out += [np.stack([np.sin(d), np.cos(d)], -1)]
+    out += [cp - np.array([PLACE_POS[0], PLACE_POS[1], 0.0])]
+    for arm in ARMS:
+        sc = col(f"{arm}_yaw_sincos")
+        hy = np.arctan2(sc[..., 0], sc[..., 1])
+        for R in (Rc, Rp["R"], Rp["L"]):
+            d = 2 * (hy - yaw(R))
+            out += [np.stack([np.sin(d), np.cos(d)], -1)]
+    return np.concatenate(out, -1).astype(np.float32)
 
 
 def _f(*v) -> str:
@@ -516,8 +572,8 @@ class AirPodsEnv(gymnasium.Env):
                  render_mode: str | None = None):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        if obs_mode not in ("state", "pixels"):
-            raise ValueError(f"obs_mode must be 'state' or 'pixels', got {obs_mode!r}")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if disturbance is not None and disturbance not in DISTURBANCES:
             raise ValueError(f"disturbance must be one of {DISTURBANCES} or None, got {disturbance!r}")
         if int(max_steps) <= 0:
@@ -537,8 +593,9 @@ class AirPodsEnv(gymnasium.Env):
         self._pinch_sid = np.array([self.ids.site["left_pinch"], self.ids.site["right_pinch"]])
         self._obj_bid = np.array([self.ids.body[k] for k in ("case", "pod_R", "pod_L")])
         self.action_space = Box(-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
-        if obs_mode == "state":
-            self.observation_space = Box(np.full(OBS_DIM, -np.inf, np.float32), np.full(OBS_DIM, np.inf, np.float32))
+        if obs_mode != "pixels":
+            n = OBS_DIM + (REL_DIM if obs_mode == "relative" else 0)
+            self.observation_space = Box(np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32))
         else:
             S = self.image_size
             cams = {k: Box(0, 255, (S, S, 3), np.uint8) for k in ("front", "wrist_left", "wrist_right")}
@@ -886,6 +943,8 @@ class AirPodsEnv(gymnasium.Env):
         s = self._state_vector()
         if self.obs_mode == "state":
             return s
+        if self.obs_mode == "relative":
+            return np.concatenate([s, relative_features(s)])
         S = self.image_size
         return {"state": s[:PROPRIO_DIM], "front": self.render_camera("front", S, S, shadows=False),
                 "wrist_left": self.render_camera("left_wrist", S, S, shadows=False),

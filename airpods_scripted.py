@@ -234,7 +234,7 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
         stage0 = info["stage"]
         obs2, r, terminated, truncated, info = env.step(a)
         if record:
-            O.append(obs if env.obs_mode == "state" else obs["state"])
+            O.append(obs["state"] if env.obs_mode == "pixels" else obs[:OBS_DIM])   # "relative": the state part
             A.append(a)
             Rw.append(r)
             S.append(stage0)
@@ -248,7 +248,7 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
            "stage_reached": info["stage_reached"].copy(), "unstable": bool(info["unstable"]),
            "terminated": bool(terminated), "attempts": stats}
     if record:
-        out.update(obs=np.asarray(O, np.float32).reshape(-1, OBS_DIM if env.obs_mode == "state" else PROPRIO_DIM),
+        out.update(obs=np.asarray(O, np.float32).reshape(-1, PROPRIO_DIM if env.obs_mode == "pixels" else OBS_DIM),
                    actions=np.asarray(A, np.float32).reshape(-1, ACTION_DIM),
                    rewards=np.asarray(Rw, np.float32), stages=np.asarray(S, np.int8),
                    next_stages=np.asarray(S2, np.int8))

@@ -31,6 +31,7 @@ class Config:
     run_dir: str = ""             # default runs/<env>-<method>-s<seed>
     data_dir: str = "data"        # where dataset files are read from / generated into (airpods)
     task: str = "standard"        # airpods difficulty, airpods_env.TASKS (the airpods preset: "easy")
+    obs: str = "state"            # airpods observation: state (48-D) | relative (+ airpods_env.relative_features)
     demo_noise: float = 1.0       # airpods: the scripted demonstrator's noise stds times this (DemoNoise.scaled)
     # flow policy (dit.py)
     horizon: int = 30             # H
@@ -160,6 +161,9 @@ def parse_args(argv=None):
     p.add_argument("--data-dir", default="data")
     p.add_argument("--task", choices=sorted(airpods_env.TASKS), default=None,
                    help="airpods task difficulty (default: the preset's; airpods preset: easy, paper preset: standard)")
+    p.add_argument("--obs", choices=("state", "relative"), default=None,
+                   help="airpods observation: state (48-D, default) or relative (the state and 49 object-relative "
+                        "features, airpods_env.relative_features)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--eval-only", metavar="POLICY", default=None,
                    help="evaluate a saved run folder's policy_<phase>.pt without training")
@@ -219,6 +223,8 @@ def parse_args(argv=None):
         p.error(f"--device {cfg.device} requested but CUDA is not available here")
     if cfg.horizon <= 0 or cfg.batch_size < 2 or cfg.dit_dim % cfg.dit_heads:
         p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
+    if cfg.env == "toy" and cfg.obs != "state":
+        p.error("--obs is for --env airpods (the toy has one observation)")
     if cfg.env == "toy" and cfg.demo_noise != 1.0:
         p.error("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
     if cfg.execute > cfg.horizon:

@@ -20,7 +20,7 @@ from sarm import chunk_reward
 
 
 # ============================================================================ environment specs
-# The trainer only sees this dict (ENVS[name](task)): make() -> env with reset/step, demos(n, seed, data_dir)
+# The trainer only sees this dict (ENVS[name](task, obs)): make() -> env with reset/step, demos(n, seed, data_dir)
 # -> episodes, stage_names, preset, time_in_obs (is a time-limit truncation observable? see chunk_episodes).  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
 # success (bool).  Per-stage evaluation reads info["stage_reached"] (stages reached at any time: retries
 # allowed) where the env has it, else info["stage_flags"].
@@ -38,12 +38,13 @@ def stage_time_progress(stage, n_stages):
     return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
 
 
-def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0):
+def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, obs="state"):
     """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
     seed) of the given task difficulty, by the scripted demonstrator with its noise stds times `noise`
     (airpods_scripted.DemoNoise.scaled), generated first if absent.  The file stores the observation before
     each action, so an episode's final observation is taken to be its last stored one (its stage label is the
-    final stage)."""
+    final stage).  obs "relative" appends airpods_env.relative_features to every stored state, as the env's
+    obs_mode "relative" does (the file itself always holds the 48-D states)."""
     name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
         ("" if noise == 1.0 else f"_noise{noise:g}")
     path = os.path.join(data_dir, name + ".npz")
@@ -64,25 +65,32 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0):
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
         stage = np.concatenate([d["stages"][idx], d["next_stages"][idx[-1:]]]).astype(np.int64)
-        eps.append({"obs": np.concatenate([d["obs"][idx], d["obs"][idx[-1:]]]), "actions": d["actions"][idx],
+        o = np.concatenate([d["obs"][idx], d["obs"][idx[-1:]]])
+        if obs == "relative":
+            o = np.concatenate([o, airpods_env.relative_features(o)], 1)
+        eps.append({"obs": o, "actions": d["actions"][idx],
                     "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
                     "success": bool(d["episode_success"][e])})
     return eps
 
 
-def airpods_spec(task):
+def airpods_spec(task, obs="state"):
     A = airpods_env
-    return dict(make=lambda: A.AirPodsEnv(task=task),
-                demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise),
+    if obs not in ("state", "relative"):
+        raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
+    return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task),
+                demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise, obs),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
-                make_disturbed=lambda name: A.AirPodsEnv(disturbance=name, task=task),
+                make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task),
                 media=lambda ep, out, label: airpods_demos.rollout_gif(ep, out, label, task))
 
 
-def toy_spec(task):
+def toy_spec(task, obs="state"):
     if task != "standard":
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
+    if obs != "state":
+        raise ValueError(f"the toy has one observation; --obs {obs} is for --env airpods")
     return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir, noise=1.0: toy_demos(n, seed, noise),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)
 

@@ -311,7 +311,7 @@ def run_one(cfg):
         raise ValueError(f"under torchrun the batch size must divide by the {WORLD.size} ranks (got {cfg.batch_size}) "
                          f"and the methods must be flow methods (bc, flowdpg, bptt, adjoint): the baselines step "
                          f"their own optimisers and are not data-parallel")
-    spec = ENVS[cfg.env](cfg.task)
+    spec = ENVS[cfg.env](cfg.task, cfg.obs)
     run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
     if WORLD.rank == 0:                                 # rank 0 alone writes the run folder and the log
         open_run_dir(run, dataclasses.asdict(cfg), dataclasses.asdict(Config()), cfg.resume)
@@ -406,7 +406,7 @@ def main(argv=None):
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
         all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]
-        summarize_seeds(all_res, ENVS[cfg.env](cfg.task), base, seeds, cfg.eval_episodes)
+        summarize_seeds(all_res, ENVS[cfg.env](cfg.task, cfg.obs), base, seeds, cfg.eval_episodes)
         return all_res
     return run_one(cfg)
 

@@ -288,6 +288,39 @@ def test_time_limit_truncates():
     assert [o[3] for o in out] == [False, False, True] and not any(o[2] for o in out)
 
 
+# ---------------------------------------------------------------- relative observations
+def test_relative_observations_match_the_sites():
+    """obs_mode "relative": the 48 state numbers, then relative_features of them, which agree with MuJoCo's own
+    sites along a demonstration (the lid tab within 0.2 mm: the lid angle is read after the last substep's
+    integration, the sites before it), and a seated pod sits at its seat."""
+    env = E.AirPodsEnv(obs_mode="relative")
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == env.observation_space.shape == (E.OBS_DIM + E.REL_DIM,) and obs.dtype == np.float32
+    script = S.demo_script(env, S.DemoNoise.off(), np.random.default_rng(1))
+    worst = np.zeros(4)
+    for k, a in zip(range(400), script):
+        obs, _, term, trunc, info = env.step(a)
+        f = obs[E.OBS_DIM:]
+        np.testing.assert_array_equal(f, E.relative_features(obs[:E.OBS_DIM]))
+        sites = [env.site_pos(n) for n in ("case_grasp", "lid_tab", "pod_R_grasp", "pod_L_grasp")]
+        for i in range(2):
+            p, hand_yaw = env.pinch_pose(i)
+            for j, q in enumerate(sites):
+                worst[j] = max(worst[j], np.abs(p - q - f[12 * i + 3 * j:12 * i + 3 * j + 3]).max())
+            d = 2 * (hand_yaw - E.mat_yaw(env.body_pose("case")[1]))
+            np.testing.assert_allclose(f[37 + 6 * i:39 + 6 * i], [np.sin(d), np.cos(d)], atol=1e-5)
+        if info["stage"] >= 4:                          # the R pod is seated: its offset from the seat is small
+            assert np.abs(f[24:27]).max() < E.CLEARANCE + 0.002 and f[28] > np.cos(np.deg2rad(20))
+        if term or trunc:
+            break
+    assert info["stage"] >= 4
+    assert worst[[0, 2, 3]].max() < 1e-5 and worst[1] < 2e-4, worst
+    with pytest.raises(ValueError, match="expects state observations"):
+        E.relative_features(np.zeros(E.OBS_DIM + 1))
+    with pytest.raises(ValueError, match="obs_mode must be one of"):
+        E.AirPodsEnv(obs_mode="rel")
+
+
 # ---------------------------------------------------------------- pixels
 def test_pixel_observations():
     env = E.AirPodsEnv(obs_mode="pixels", image_size=64)

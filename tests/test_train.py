@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -137,6 +138,8 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--gamma", "0"], "0 < gamma <= 1; got 0.0"),
                                       (["--rho", "0"], "0 < rho <= 1; got 0.0"),
                                       (["--r-fail", "inf"], "--r-fail must be finite; got inf"),
+                                      (["--obs", "relative"], "--obs is for --env airpods"),
+                                      (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
                                       (["--device", "cuda:7"], "CUDA is not available")])
 def test_bad_cli_input_gets_one_line_message(argv, msg):
     if "cuda" in argv[-1] and torch.cuda.is_available():
@@ -232,6 +235,29 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     assert "Re-grasp (object replaced in tray)" in text and "| Offline | +Online | Δ |" in text
     again = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])   # later, from the saved run
     assert again["reopen"]["Offline"]["n_fired"] == dist["reopen"]["Offline"]["n_fired"]
+
+
+def test_relative_observations_reach_data_env_and_policy(tmp_path):
+    """--obs relative: the demonstrations get relative_features appended to their stored states (the file keeps
+    the 48), the evaluation env observes the same 97 numbers, and the policy is built for them."""
+    import airpods_env as E
+    from checkpoints import load_policy
+    eps = data.airpods_demo_episodes(2, 0, str(tmp_path / "data"), "easy", obs="relative")
+    plain = data.airpods_demo_episodes(2, 0, str(tmp_path / "data"), "easy")
+    assert eps[0]["obs"].shape[1] == E.OBS_DIM + E.REL_DIM and plain[0]["obs"].shape[1] == E.OBS_DIM
+    np.testing.assert_array_equal(eps[0]["obs"][:, :E.OBS_DIM], plain[0]["obs"])
+    np.testing.assert_array_equal(eps[1]["obs"][:, E.OBS_DIM:], E.relative_features(plain[1]["obs"]))
+    o, _ = data.ENVS["airpods"]("easy", "relative")["make"]().reset(seed=0)
+    assert o.shape == (E.OBS_DIM + E.REL_DIM,)
+    run = str(tmp_path / "run")
+    res = train.main(["--env", "airpods", "--obs", "relative", "--method", "bc", "--n-demos", "2", "--n-off", "4",
+                      "--eval-episodes", "1", "--sarm-steps", "5", "--batch-size", "8", "--disturbance-trials", "0",
+                      "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+    assert list(res) == ["BC"]
+    cfg, norm, actor = load_policy(os.path.join(run, "policy_bc_offline.pt"))
+    assert cfg.obs == "relative" and len(norm.obs_mean) == actor.cfg.state_dim == E.OBS_DIM + E.REL_DIM
+    with pytest.raises(ValueError, match="the toy has one observation"):
+        data.ENVS["toy"]("standard", "relative")
 
 
 def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
