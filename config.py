@@ -32,6 +32,7 @@ class Config:
     data_dir: str = "data"        # where dataset files are read from / generated into (airpods)
     task: str = "standard"        # airpods difficulty, airpods_env.TASKS (the airpods preset: "easy")
     obs: str = "state"            # airpods observation: state (48-D) | relative (+ airpods_env.relative_features)
+    obs_clip: float = 0.0         # clip the observation z-scores to [-obs_clip, obs_clip] (0: off; data.Normalizer)
     demo_noise: float = 1.0       # airpods: the scripted demonstrator's noise stds times this (DemoNoise.scaled)
     # flow policy (dit.py)
     horizon: int = 30             # H
@@ -131,6 +132,7 @@ FLOAT_FLAGS = {
     "ema_decay": ("0 <= ema_decay < 1", lambda x: 0 <= x < 1),
     "online_lr_scale": ("online_lr_scale > 0", lambda x: x > 0),
     "demo_noise": ("demo_noise > 0", lambda x: x > 0),
+    "obs_clip": ("obs_clip >= 0 (0: off)", lambda x: x >= 0),
 }
 
 

@@ -113,20 +113,24 @@ class Normalizer:
     """Observation mean/std and per-dimension action range from the offline data (saved with checkpoints).
     The std has a floor of STD_FLOOR: a dimension that barely moves in the demonstrations (the AirPods case
     stays level, so its quaternion's std is ~4e-4) would otherwise turn a small tilt at deployment into a
-    z-score of 100 and push the policy far out of its training distribution."""
+    z-score of 100 and push the policy far out of its training distribution.  clip > 0 also clips every
+    z-score to [-clip, clip] (`--obs-clip`; 0: off): the floor alone still gives z-scores up to ~90 when a pod
+    tilts, which the demonstrations never show (issue 9, `online_data_check.py`)."""
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_low: np.ndarray
     act_high: np.ndarray
+    clip: float = 0.0
 
     @staticmethod
-    def fit(episodes):
+    def fit(episodes, clip=0.0):
         obs = np.concatenate([e["obs"] for e in episodes])
         act = np.concatenate([e["actions"] for e in episodes])
-        return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, STD_FLOOR), act.min(0), act.max(0))
+        return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, STD_FLOOR), act.min(0), act.max(0), float(clip))
 
     def obs(self, o):
-        return (o - self.obs_mean) / self.obs_std
+        z = (o - self.obs_mean) / self.obs_std
+        return np.clip(z, -self.clip, self.clip) if self.clip > 0 else z
 
     def act(self, a):                       # raw -> [-1, 1]
         return 2 * (a - self.act_low) / np.maximum(self.act_high - self.act_low, 1e-6) - 1

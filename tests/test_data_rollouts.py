@@ -93,3 +93,21 @@ def test_online_collection_draws_x0_unless_no_explore_x0(explore_x0):
     deployed = make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(3))(obs)
     assert np.array_equal(a1, a2) == (not explore_x0)      # a draw each time, or the deployment's x0 = 0 solve
     assert np.array_equal(a1, deployed) == (not explore_x0)
+
+
+def test_observation_clip_bounds_z_scores_and_is_saved(tmp_path):
+    """Normalizer.clip (--obs-clip): 0 leaves the z-scores alone, c > 0 clips them to [-c, c] and changes
+    nothing inside; the clip travels with a saved policy."""
+    from checkpoints import load_policy, save_policy
+    eps = [_episode(5, True)]
+    n0, n3 = Normalizer.fit(eps), Normalizer.fit(eps, clip=3.0)
+    o = np.array([[2.5, 100.0, -1e4]], np.float32)
+    z = n0.obs(o)
+    assert z.max() > 3 and z.min() < -3
+    np.testing.assert_allclose(n3.obs(o), np.clip(z, -3, 3))
+    inside = n0.obs_mean[None] + 0.5 * n0.obs_std[None]
+    np.testing.assert_array_equal(n3.obs(inside), n0.obs(inside))
+    cfg = train.Config(horizon=2, dit_dim=8, dit_depth=1, dit_heads=2, critic_hidden=8, obs_clip=3.0)
+    path = str(tmp_path / "policy_bc_offline.pt")
+    save_policy(path, train.make_agent(cfg, 3, 2, "bc"), n3, cfg, {})
+    assert load_policy(path)[1].clip == 3.0

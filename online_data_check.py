@@ -1,0 +1,99 @@
+"""What the online phase's data asks of the actor (issue 9, step 4): L_BC of a finished AirPods run's actor on
+its own exploratory rollouts, against L_BC on the demonstrations.
+
+    python online_data_check.py runs/RUN [--phase flowdpg_offline] [--episodes 16] [--n 2048] [--seed 0]
+                                [--obs-clip Z]
+
+The online phase of Algorithm alg:main trains the actor on 1:1 batches of D_off and D_on, and on AirPods L_BC
+on those batches is 4-5 times its offline value (AIRPODS_NOTES.md, sessions 3-6). A guess from session 5:
+with execute < H (the preset runs 5 of each 10-step chunk), every stored D_on chunk a_{t:t+H} is stitched from
+two or more sampled chunks, so it is no sample of the flow. This measures it. The rollouts are the online
+phase's own (the deployed EMA actor, x0 ~ N(0, I) as in `rollouts.make_policy(explore=True)`), once with the
+run's execute and once executing whole chunks (execute = H); their chunks (`data.chunk_episodes`, one per
+step) are split into windows that start where the policy re-planned (t mod execute = 0) and the others.
+With execute = H an aligned window is exactly one sampled chunk. L_BC = ||v(x_t, t, s) - u_t||^2 (flowdpg.py)
+of the trained actor (the checkpoint's raw weights, which the losses train), at fixed x0, t draws per row.
+Each row also gives the median over chunks, and the share of chunks whose state has an observation z-score
+|z| > 10 somewhere (data.Normalizer; the demonstrations' largest is printed first). --obs-clip Z rolls out and
+scores with the z-scores clipped to [-Z, Z] (train.py's --obs-clip) instead of the run's own setting.
+"""
+import argparse
+import dataclasses
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from airpods_critic_check import load_run
+from data import ENVS, chunk_episodes
+from flowdpg import flow_terms, sq_norm
+from rollouts import make_policy, rollout
+
+
+@torch.no_grad()
+def bc_loss(actor, norm, chunks, idx, seed):
+    """Mean and standard error of L_BC over the chunks idx (fixed x0, t draws from seed)."""
+    if len(idx) == 0:
+        return (float("nan"),) * 4
+    s = torch.as_tensor(norm.obs(chunks["obs"][idx]), dtype=torch.float32)
+    x1 = torch.as_tensor(norm.act(chunks["actions"][idx]), dtype=torch.float32)
+    f = flow_terms(actor, s, x1, generator=torch.Generator().manual_seed(seed))
+    per = sq_norm(f["v_t"] - f["u_t"]).numpy()
+    far = float((np.abs((chunks["obs"][idx] - norm.obs_mean) / norm.obs_std).max(1) > 10).mean())
+    return float(per.mean()), float(per.std() / np.sqrt(len(per))), float(np.median(per)), far
+
+
+def window_starts(episodes):
+    """The step t within its episode of every chunk chunk_episodes makes, in its order."""
+    return np.concatenate([np.arange(len(e["actions"])) for e in episodes])
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run")
+    p.add_argument("--phase", default="flowdpg_offline")
+    p.add_argument("--episodes", type=int, default=16, help="exploratory rollouts per execute length")
+    p.add_argument("--n", type=int, default=2048, help="chunks per row (a random subset where there are more)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--obs-clip", type=float, default=None, help="clip observation z-scores (default: the run's)")
+    a = p.parse_args(argv)
+    if a.episodes <= 0 or a.n <= 0 or (a.obs_clip is not None and not a.obs_clip >= 0):
+        p.error("--episodes and --n must be positive, --obs-clip >= 0")
+    try:
+        cfg, norm, ema, raw, _ = load_run(a.run, a.phase)
+    except ValueError as e:
+        print(f"online_data_check.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    actor = raw if raw is not None else ema
+    if a.obs_clip is not None:
+        norm = dataclasses.replace(norm, clip=a.obs_clip)
+    spec = ENVS[cfg.env](cfg.task, cfg.obs)
+    rng = np.random.default_rng(a.seed)
+    pick = lambda idx: idx if len(idx) <= a.n else rng.choice(idx, a.n, replace=False)
+    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
+    off = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
+    z_demo = np.abs((off["obs"] - norm.obs_mean) / norm.obs_std).max()
+    rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), a.seed), "-")]
+    for exe in dict.fromkeys([cfg.execute or cfg.horizon, cfg.horizon]):
+        c = SimpleNamespace(**{**vars(cfg), "execute": exe})
+        pol = make_policy(ema, norm, c, torch.Generator().manual_seed(a.seed), explore=True)
+        eps = rollout(spec, pol, [7_000_000 + a.seed * 1000 + i for i in range(a.episodes)])
+        ch, t = chunk_episodes(eps, cfg.horizon, spec["time_in_obs"]), window_starts(eps)
+        succ = f"{np.mean([e['success'] for e in eps]):.0%}"
+        for name, mask in (("re-planning starts (t mod execute = 0)", t % exe == 0), ("other starts", t % exe != 0)):
+            if mask.any():
+                rows.append((f"D_on, execute {exe} of H {cfg.horizon}", name,
+                             *bc_loss(actor, norm, ch, pick(np.flatnonzero(mask)), a.seed), succ))
+        print(f"[rollouts] execute {exe}: {len(eps)} episodes, {len(ch['obs'])} chunks, success {succ}", flush=True)
+    print(f"\n{a.run} ({a.phase}), observation clip {norm.clip:g} (0: off): L_BC of the trained actor over up "
+          f"to {a.n} chunks per row; the demonstrations' largest |z| is {z_demo:.1f}\n")
+    print("| data | windows | L_BC mean | ± | median | states with some \\|z\\| > 10 | rollout success |\n"
+          "|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.2f} | {r[3]:.2f} | {r[4]:.2f} | {r[5]:.0%} | {r[6]} |")
+
+
+if __name__ == "__main__":
+    main()
