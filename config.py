@@ -76,6 +76,8 @@ class Config:
     ema_decay: float = 0.0        # EMA of the actor's weights (0: off); the EMA copy is evaluated, saved, deployed
     online_lr_scale: float = 1.0  # online phase: both learning rates times this
     critic_warmup_on: int = 0     # online phase: the first steps update the critics only (D_on fills first)
+    freeze_state_embed_online: bool = False  # online phase: the DiT's state MLP s_embed is not updated (our
+                                  # stand-in for Algorithm 1's frozen backbone: this DiT reads the state directly)
     # pipeline
     n_off: int = 10_000           # N_off
     n_on: int = 6_000             # N_on
@@ -182,6 +184,8 @@ def parse_args(argv=None):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     for name, (rule, _) in FLOAT_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None, help="finite" + (f", {rule}" if rule else ""))
+    p.add_argument("--freeze-state-embed-online", action="store_true",
+                   help="online phase: keep the DiT's state MLP (s_embed) fixed, as Algorithm 1 keeps the backbone")
     p.add_argument("--no-cons", action="store_true", help="ablation: drop Eq. (cons)")
     p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
     p.add_argument("--no-progress", action="store_true", help="reward ablation: drop the progress term of Eq. (chunkreward)")
@@ -204,7 +208,8 @@ def parse_args(argv=None):
     a = p.parse_args(argv)
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
                  resume=a.resume, use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward,
-                 use_progress=not a.no_progress, use_stage=not a.no_stage, use_terminal=not a.no_terminal)
+                 use_progress=not a.no_progress, use_stage=not a.no_stage, use_terminal=not a.no_terminal,
+                 freeze_state_embed_online=a.freeze_state_embed_online)
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
                  and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}

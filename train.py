@@ -226,6 +226,8 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         print(f"[{phase}] in-process rollouts: the rollout worker runs the flow methods' policies only")
     workers = [RolloutWorker(cfg, norm, deployed, seed0 + n_eps + 50_000_000 * i)   # a seed stream each
                for i in range(cfg.rollout_workers)] if use_worker and WORLD.rank == 0 else []
+    for prm in ag.actor.s_embed.parameters():        # Algorithm 1: "backbone frozen" online (--freeze-state-embed-online)
+        prm.requires_grad_(not (online and cfg.freeze_state_embed_online))
     ag.actor_fwd, ag.critic_fwd = distributed.wrap(ag.actor), distributed.wrap(ag.critic_obj)  # same modules in one process
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     t0, diag_cos, don_diag = time.time(), [], {}

@@ -95,6 +95,23 @@ def test_methods_draw_one_batch_stream(tmp_path):
     assert max((bc[key] - fd5[key]).abs().max().item() for key in bc) > 1e-4
 
 
+def test_freeze_state_embed_online_keeps_only_the_state_mlp(tmp_path):
+    """--freeze-state-embed-online: the online phase leaves the DiT's state MLP (s_embed) as the offline phase
+    ended it, and trains everything else; the offline phase is not affected."""
+    ck = {}
+    for frozen in (False, True):
+        run = str(tmp_path / f"frozen{frozen}")
+        train.main(TINY + ["--method", "flowdpg", "--run-dir", run] + ["--freeze-state-embed-online"] * frozen)
+        ck[frozen] = [torch.load(os.path.join(run, f"ckpt_flowdpg_{p}.pt"), weights_only=True)["actor"]
+                      for p in ("offline", "online")]
+    for frozen, (off, on) in ck.items():
+        moved = {k for k in off if not torch.equal(off[k], on[k])}
+        s_embed = {k for k in off if k.startswith("s_embed.")}
+        assert s_embed and (moved.isdisjoint(s_embed) if frozen else s_embed <= moved), (frozen, moved & s_embed)
+        assert any(k.startswith("blocks.") for k in moved)
+    assert all(torch.equal(ck[False][0][k], ck[True][0][k]) for k in ck[False][0])     # offline: the same
+
+
 def test_seed_summary_prints_the_paired_difference(tmp_path):
     spec = data.ENVS["toy"]("standard")
     res = lambda bc, fd: {name: {**{f"stage/{n}": x for n in spec["stage_names"]}, "success": x, "avg": x,
