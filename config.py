@@ -75,6 +75,7 @@ class Config:
     lr_schedule: str = "constant" # constant | cosine (actor and critic lr decayed to 0 over each phase's steps)
     ema_decay: float = 0.0        # EMA of the actor's weights (0: off); the EMA copy is evaluated, saved, deployed
     online_lr_scale: float = 1.0  # online phase: both learning rates times this
+    online_ratio: float = 0.5     # online phase: share of each mini-batch drawn from D_on (the paper's 1:1 = 0.5)
     critic_warmup_on: int = 0     # online phase: the first steps update the critics only (D_on fills first)
     freeze_state_embed_online: bool = False  # online phase: the DiT's state MLP s_embed is not updated (our
                                   # stand-in for Algorithm 1's frozen backbone: this DiT reads the state directly)
@@ -133,6 +134,7 @@ FLOAT_FLAGS = {
     "weight_decay": ("weight_decay >= 0", lambda x: x >= 0), "grad_clip": ("grad_clip > 0", lambda x: x > 0),
     "ema_decay": ("0 <= ema_decay < 1", lambda x: 0 <= x < 1),
     "online_lr_scale": ("online_lr_scale > 0", lambda x: x > 0),
+    "online_ratio": ("0 <= online_ratio <= 1", lambda x: 0 <= x <= 1),
     "demo_noise": ("demo_noise > 0", lambda x: x > 0),
     "obs_clip": ("obs_clip >= 0 (0: off)", lambda x: x >= 0),
 }

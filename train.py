@@ -192,6 +192,15 @@ def update(ag: Agent, b, cfg, k, diagnostics=True, actor=True):
 
 
 # ============================================================================ one training phase
+def mixed_batch(off_buf, on_buf, n, ratio, gen):
+    """Algorithm 1's mini-batch: from D_off alone offline (on_buf None); online, int(n (1 - ratio)) rows from
+    D_off, then the rest from D_on (ratio 0.5: the paper's ~1:1; --online-ratio)."""
+    if on_buf is None:
+        return sample(off_buf, n, gen)
+    n_off = int(n * (1 - ratio))
+    return cat_buffers(sample(off_buf, n_off, gen), sample(on_buf, n - n_off, gen))
+
+
 def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
     """Offline phase (online=False: batches from D_off) or online phase (1:1 from D_off and D_on, rollouts
     of the deployed policy every rollout_every steps, sync every N_sync).  deployed: a copy of the actor
@@ -245,10 +254,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
                 n_eps += len(eps)
                 on_buf, don_diag = add_episodes(on_buf, eps, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
                                                 cfg.oracle_reward, cfg.device, phase)
-            if online and on_buf is not None:                                           # 1:1 mini-batch
-                b = cat_buffers(sample(off_buf, nb // 2, gen), sample(on_buf, nb - nb // 2, gen))
-            else:
-                b = sample(off_buf, nb, gen)
+            b = mixed_batch(off_buf, on_buf if online else None, nb, cfg.online_ratio, gen)
             for opt, lr in ((ag.opt_actor, cfg.lr_actor), (ag.opt_critic, cfg.lr_critic)):
                 opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, n_steps, online)
             ag.actor.train()

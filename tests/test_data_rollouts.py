@@ -111,3 +111,20 @@ def test_observation_clip_bounds_z_scores_and_is_saved(tmp_path):
     path = str(tmp_path / "policy_bc_offline.pt")
     save_policy(path, train.make_agent(cfg, 3, 2, "bc"), n3, cfg, {})
     assert load_policy(path)[1].clip == 3.0
+
+
+@pytest.mark.parametrize("ratio,n_on", [(0.5, 4), (0.25, 2), (0.0, 0), (1.0, 8)])
+def test_online_batch_ratio(ratio, n_on):
+    """train.mixed_batch: offline all rows from D_off; online, the share --online-ratio from D_on (0.5 is the
+    paper's 1:1, drawn as before the flag existed: D_off's half first, from the same generator)."""
+    off = {"s": torch.zeros(50, 1)}
+    on = {"s": torch.ones(30, 1)}
+    b = train.mixed_batch(off, on, 8, ratio, torch.Generator().manual_seed(0))
+    assert b["s"].shape == (8, 1) and int(b["s"].sum()) == n_on
+    assert int(train.mixed_batch(off, None, 8, ratio, torch.Generator().manual_seed(0))["s"].sum()) == 0
+    if ratio == 0.5:
+        g, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+        off2 = {"s": torch.arange(50.0)[:, None]}
+        on2 = {"s": 100 + torch.arange(30.0)[:, None]}
+        old = torch.cat([off2["s"][torch.randint(50, (4,), generator=g2)], on2["s"][torch.randint(30, (4,), generator=g2)]])
+        assert torch.equal(train.mixed_batch(off2, on2, 8, 0.5, g)["s"], old)
