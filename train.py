@@ -229,6 +229,8 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         print(f"[{phase}] resumed at step {k0}/{n_steps}")
         if st.get("done"):
             return ag, on_buf
+    elif cfg.resume:                       # killed before this phase's first checkpoint: its lines go again
+        logger.truncate(phase, 0)
     seed0 = 5_000_000 + 10_000 * cfg.seed
     use_worker = online and cfg.async_rollouts and not ag.extra and ag.method != "recap"
     if online and cfg.async_rollouts and not use_worker:

@@ -112,6 +112,18 @@ def test_freeze_state_embed_online_keeps_only_the_state_mlp(tmp_path):
     assert all(torch.equal(ck[False][0][k], ck[True][0][k]) for k in ck[False][0])     # offline: the same
 
 
+def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
+    """A run killed in a phase before that phase's first checkpoint: on --resume the phase starts over, and the
+    lines it had logged are not left beside the new ones."""
+    run = str(tmp_path / "run")
+    args = TINY + ["--method", "flowdpg", "--ckpt-every", "1000", "--run-dir", run]
+    train.main(args)
+    os.remove(os.path.join(run, "ckpt_flowdpg_online.pt"))           # as if killed before its first checkpoint
+    train.main(args + ["--resume"])
+    steps = [r["step"] for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
+    assert steps == [5, 10]
+
+
 def test_seed_summary_prints_the_paired_difference(tmp_path):
     spec = data.ENVS["toy"]("standard")
     res = lambda bc, fd: {name: {**{f"stage/{n}": x for n in spec["stage_names"]}, "success": x, "avg": x,
