@@ -101,7 +101,7 @@ def toy_demos(n, seed, noise=1.0):
     return toy_env.generate_demos(n, seed)
 
 
-ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task)
+ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, obs)
 
 
 # ============================================================================ data
