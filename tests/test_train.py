@@ -266,7 +266,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     assert again["reopen"]["Offline"]["n_fired"] == dist["reopen"]["Offline"]["n_fired"]
 
 
-def test_relative_observations_reach_data_env_and_policy(tmp_path):
+def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     """--obs relative: the demonstrations get relative_features appended to their stored states (the file keeps
     the 48), the evaluation env observes the same 97 numbers, and the policy is built for them."""
     import airpods_env as E
@@ -285,6 +285,15 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path):
     assert list(res) == ["BC"]
     cfg, norm, actor = load_policy(os.path.join(run, "policy_bc_offline.pt"))
     assert cfg.obs == "relative" and len(norm.obs_mean) == actor.cfg.state_dim == E.OBS_DIM + E.REL_DIM
+    # online_data_check.py on this run: the demonstrations' row, then both execute lengths' two window kinds
+    import online_data_check
+    ep = [{"actions": np.zeros((3, 1))}, {"actions": np.zeros((2, 1))}]
+    np.testing.assert_array_equal(online_data_check.window_starts(ep), [0, 1, 2, 0, 1])
+    online_data_check.main([run, "--phase", "bc_offline", "--episodes", "1", "--n", "16"])
+    rows = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| D_")]
+    assert len(rows) == 5 and rows[0].startswith("| D_off (demonstrations) | all |")
+    assert [r.split(" | ")[0] for r in rows[1:]] == ["| D_on, execute 5 of H 10"] * 2 + ["| D_on, execute 10 of H 10"] * 2
+    assert all(0 < float(r.split(" | ")[2]) < 1e6 for r in rows)                       # L_BC, finite
     with pytest.raises(ValueError, match="the toy has one observation"):
         data.ENVS["toy"]("standard", "relative")
 
