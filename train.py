@@ -16,9 +16,9 @@ Pipeline (Sec. 3.3):
      used to label every chunk's reward with Eq. (chunkreward), offline data and online rollouts alike;
   3. offline phase: actor v_theta, twin critics and V trained together for N_off steps (``update``);
   4. online phase: rollouts of the deployed policy are appended to D_on, mini-batches are drawn 1:1 from
-     D_off and D_on, and the deployed policy is synced every N_sync steps.  The rollouts come from the
-     learner's process between updates (default: reproducible under a seed) or, with --async-rollouts, from
-     a RolloutWorker process that runs alongside the learner;
+     D_off and D_on (--online-ratio), and the deployed policy is synced every N_sync steps.  The rollouts come
+     from the learner's process between updates (default: reproducible under a seed) or, with
+     --async-rollouts, from a RolloutWorker process that runs alongside the learner;
   5. evaluation on fresh seeds: per-stage success (stage reached, retries allowed), Overall, Avg, return
      (Table main_airpods' layout); on airpods also the recovery rate of the offline and +online policies
      under each disturbance family (Table q2_disturbance) and a GIF of one rollout.
@@ -202,7 +202,7 @@ def mixed_batch(off_buf, on_buf, n, ratio, gen):
 
 
 def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
-    """Offline phase (online=False: batches from D_off) or online phase (1:1 from D_off and D_on, rollouts
+    """Offline phase (online=False: batches from D_off) or online phase (D_off : D_on by mixed_batch, rollouts
     of the deployed policy every rollout_every steps, sync every N_sync).  deployed: a copy of the actor
     (and, for a baseline, dep_extra a copy of its modules) that the rollouts run."""
     online, dep_extra = deployed is not None, copy.deepcopy(ag.extra)
