@@ -32,7 +32,7 @@ import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, demo_script
 from checkpoints import load_policy, safe_load
-from data import ENVS, chunk_episodes
+from data import chunk_episodes, env_spec
 from dit import VelocityField, sample_actions
 from flowdpg import FlowDPGConfig, adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from iql import IQLConfig, ValueHead
@@ -113,7 +113,7 @@ def policy_attempts(cfg, norm, actor, head, n, seed):
     stores them) in the insertion stages z = 3 (R pod) and z = 5 (L pod); good if the episode later gets past
     that stage, failed if it never does.  Prints the chunk counts, mean Q and the AUC, over all chunks of the
     stage and over those of its first 20 steps (before a stuck pod is plain to see)."""
-    spec = ENVS["airpods"](cfg.task, cfg.obs)
+    spec = env_spec(cfg)
     eps = rollout(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)),
                   [20_000_000 + 1000 * seed + i for i in range(n)])
     print(f"(a') policy rollouts (x0 = {'0' if cfg.x0_zero else 'N(0, I)'}), {n} episodes, success "
@@ -160,7 +160,7 @@ def main(argv=None):
     cfg, norm, ema, raw, head = load_run(a.run, a.phase)
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
-    demos = ENVS["airpods"](cfg.task, cfg.obs)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
+    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)

@@ -104,6 +104,11 @@ def toy_demos(n, seed, noise=1.0):
 ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, obs)
 
 
+def env_spec(cfg):
+    """The spec of a run's config (a Config or its saved namespace): its env, task difficulty and observation."""
+    return ENVS[cfg.env](cfg.task, cfg.obs)
+
+
 # ============================================================================ data
 STD_FLOOR = 1e-2
 
@@ -128,8 +133,11 @@ class Normalizer:
         act = np.concatenate([e["actions"] for e in episodes])
         return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, STD_FLOOR), act.min(0), act.max(0), float(clip))
 
+    def z(self, o):                         # the z-scores before the clip
+        return (o - self.obs_mean) / self.obs_std
+
     def obs(self, o):
-        z = (o - self.obs_mean) / self.obs_std
+        z = self.z(o)
         return np.clip(z, -self.clip, self.clip) if self.clip > 0 else z
 
     def act(self, a):                       # raw -> [-1, 1]

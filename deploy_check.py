@@ -20,7 +20,7 @@ import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from checkpoints import load_policy
-from data import ENVS
+from data import env_spec
 from dit import sample_actions
 from rollouts import evaluate, make_policy
 
@@ -42,7 +42,7 @@ def run_setting(path, n, seed, T, ex, sigma):
     cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
     sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * z)
     seed = cfg.seed if seed is None else seed
-    res, _ = evaluate(ENVS[cfg.env](cfg.task, cfg.obs), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
+    res, _ = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
                       n, seed)
     return res
 

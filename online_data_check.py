@@ -27,21 +27,20 @@ import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_critic_check import load_run
-from data import ENVS, chunk_episodes
+from data import chunk_episodes, env_spec
 from flowdpg import flow_terms, sq_norm
 from rollouts import make_policy, rollout
 
 
 @torch.no_grad()
 def bc_loss(actor, norm, chunks, idx, seed):
-    """Mean and standard error of L_BC over the chunks idx (fixed x0, t draws from seed)."""
-    if len(idx) == 0:
-        return (float("nan"),) * 4
+    """L_BC over the chunks idx (fixed x0, t draws from seed): mean, its standard error, median, and the share
+    of chunks whose state has some unclipped z-score |z| > 10."""
     s = torch.as_tensor(norm.obs(chunks["obs"][idx]), dtype=torch.float32)
     x1 = torch.as_tensor(norm.act(chunks["actions"][idx]), dtype=torch.float32)
     f = flow_terms(actor, s, x1, generator=torch.Generator().manual_seed(seed))
     per = sq_norm(f["v_t"] - f["u_t"]).numpy()
-    far = float((np.abs((chunks["obs"][idx] - norm.obs_mean) / norm.obs_std).max(1) > 10).mean())
+    far = float((np.abs(norm.z(chunks["obs"][idx])).max(1) > 10).mean())
     return float(per.mean()), float(per.std() / np.sqrt(len(per))), float(np.median(per)), far
 
 
@@ -69,12 +68,12 @@ def main(argv=None):
     actor = raw if raw is not None else ema
     if a.obs_clip is not None:
         norm = dataclasses.replace(norm, clip=a.obs_clip)
-    spec = ENVS[cfg.env](cfg.task, cfg.obs)
+    spec = env_spec(cfg)
     rng = np.random.default_rng(a.seed)
     pick = lambda idx: idx if len(idx) <= a.n else rng.choice(idx, a.n, replace=False)
     demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
     off = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
-    z_demo = np.abs((off["obs"] - norm.obs_mean) / norm.obs_std).max()
+    z_demo = np.abs(norm.z(off["obs"])).max()
     rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), a.seed), "-")]
     for exe in dict.fromkeys([cfg.execute or cfg.horizon, cfg.horizon]):
         c = SimpleNamespace(**{**vars(cfg), "execute": exe})

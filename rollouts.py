@@ -17,7 +17,7 @@ import torch
 
 import airpods_env  # before anything imports mujoco: it sets MUJOCO_GL=egl
 from checkpoints import load_policy
-from data import ENVS, Normalizer
+from data import Normalizer, env_spec
 from dit import DiTConfig, VelocityField, sample_actions
 from reports import write_disturbance_table, write_table
 
@@ -119,7 +119,7 @@ def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     cfg, norm, actor = load_policy(path)
     cfg.x0_zero = cfg.x0_zero if x0_zero is None else x0_zero
     n_episodes = n_episodes or cfg.eval_episodes
-    spec = ENVS[cfg.env](cfg.task, cfg.obs)
+    spec = env_spec(cfg)
     if disturbance:
         if "make_disturbed" not in spec:
             raise ValueError(f"--disturbance needs an env with disturbances (airpods), not {cfg.env}")
@@ -162,7 +162,7 @@ def disturbance_table_of_run(run, n, method="flowdpg"):
                                 f"offline and online phase)")
     loaded = {k: load_policy(p) for k, p in paths.items()}
     cfg, norm, _ = loaded["Offline"]
-    spec = ENVS[cfg.env](cfg.task, cfg.obs)
+    spec = env_spec(cfg)
     if "make_disturbed" not in spec:
         raise ValueError(f"--disturbance-table needs an env with disturbances (airpods), not {cfg.env}")
     return disturbance_table(spec, {k: v[2] for k, v in loaded.items()}, norm, cfg,
@@ -188,7 +188,7 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
     outbox.cancel_join_thread()               # at exit, do not wait for episodes the learner will never read
     torch.set_num_threads(1)
     cfg = SimpleNamespace(**{**cfg_dict, "device": "cpu"})
-    spec, norm = ENVS[cfg.env](cfg.task, cfg.obs), Normalizer(**norm_dict)
+    spec, norm = env_spec(cfg), Normalizer(**norm_dict)
     actor = VelocityField(DiTConfig(**state["dit"])).eval()
     gen, n = torch.Generator().manual_seed(seed0), 0
     try:

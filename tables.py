@@ -28,7 +28,7 @@ import threading
 import baselines
 import distributed
 import train
-from data import ENVS
+from data import env_spec
 from reports import summarize_seeds
 from rollouts import exit_with_parent
 
@@ -136,7 +136,7 @@ def main(argv=None):
     groups = {train.NAMES[m]: FAMILY_TITLES[baselines.FAMILY[m]] for m in baselines.METHODS}
     groups.update({"FlowDPG (offline)": FAMILY_TITLES["critic-gradient"], "FlowDPG (+online)": FAMILY_TITLES["critic-gradient"]})
     title = {"main": "Table main_airpods", "ablation": "Ablation (Sec. q3)", "reward": "Reward ablation (Sec. q4)"}[a.table]
-    return summarize_seeds(per_seed, ENVS[cfg.env](cfg.task, cfg.obs), base, a.seeds, cfg.eval_episodes,
+    return summarize_seeds(per_seed, env_spec(cfg), base, a.seeds, cfg.eval_episodes,
                            stem=f"table_{a.table}", groups=groups if a.table == "main" else None,
                            title=f"{title}, {cfg.env}")
 

@@ -54,7 +54,7 @@ import baselines
 import distributed
 from checkpoints import Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, save_policy, set_rng_state
 from config import NAMES, Config, method_list, parse_args
-from data import ENVS, Normalizer, add_episodes, cat_buffers, chunk_episodes, label_rewards, sample, to_tensors
+from data import Normalizer, add_episodes, cat_buffers, chunk_episodes, env_spec, label_rewards, sample, to_tensors
 from dit import DiTConfig, VelocityField
 from distributed import WORLD
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
@@ -225,12 +225,11 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         if online:
             deployed.load_state_dict(st["deployed"])
             baselines.load_extra_state(dep_extra, st["deployed_extra"])
-        logger.truncate(phase, k0)
         print(f"[{phase}] resumed at step {k0}/{n_steps}")
         if st.get("done"):
             return ag, on_buf
-    elif cfg.resume:                       # killed before this phase's first checkpoint: its lines go again
-        logger.truncate(phase, 0)
+    if cfg.resume:              # lines logged after the checkpoint (all of them where there was none) go again
+        logger.truncate(phase, k0)
     seed0 = 5_000_000 + 10_000 * cfg.seed
     use_worker = online and cfg.async_rollouts and not ag.extra and ag.method != "recap"
     if online and cfg.async_rollouts and not use_worker:
@@ -321,7 +320,7 @@ def run_one(cfg):
         raise ValueError(f"under torchrun the batch size must divide by the {WORLD.size} ranks (got {cfg.batch_size}) "
                          f"and the methods must be flow methods (bc, flowdpg, bptt, adjoint): the baselines step "
                          f"their own optimisers and are not data-parallel")
-    spec = ENVS[cfg.env](cfg.task, cfg.obs)
+    spec = env_spec(cfg)
     run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
     if WORLD.rank == 0:                                 # rank 0 alone writes the run folder and the log
         open_run_dir(run, dataclasses.asdict(cfg), dataclasses.asdict(Config()), cfg.resume)
@@ -416,7 +415,7 @@ def main(argv=None):
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
         all_res = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in seeds]
-        summarize_seeds(all_res, ENVS[cfg.env](cfg.task, cfg.obs), base, seeds, cfg.eval_episodes)
+        summarize_seeds(all_res, env_spec(cfg), base, seeds, cfg.eval_episodes)
         return all_res
     return run_one(cfg)
 
