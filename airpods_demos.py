@@ -106,7 +106,14 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     arrays["meta_json"] = np.array(json.dumps(meta))
     d = os.path.dirname(os.path.abspath(out))
     os.makedirs(d, exist_ok=True)
-    np.savez_compressed(out, **arrays)
+    tmp = f"{out}.{os.getpid()}.tmp"           # atomic: a kill mid-write, or two runs generating at once, never
+    try:                                         # leave a half-written file where the next run would read it
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
     with open(os.path.splitext(out)[0] + ".json", "w") as f:
         json.dump(meta, f, indent=1)
     return meta

@@ -67,6 +67,23 @@ def test_dataset_roundtrip_and_validation(tmp_path):
         D.load_dataset(str(tmp_path / "missing.npz"))
 
 
+def test_interrupted_generation_keeps_the_previous_file(tmp_path, monkeypatch):
+    """generate_dataset writes to a temporary file and renames it: a write that dies half-way leaves the
+    previous dataset readable and no temporary file behind."""
+    path = str(tmp_path / "demos.npz")
+    D.generate_dataset(path, episodes=1, seed0=5, noise=S.DemoNoise.off(), verbose=False)
+    before = D.load_dataset(path)["obs"]
+
+    def dies_mid_write(f, **arrays):
+        (open(f, "wb") if isinstance(f, str) else f).write(b"PK\x03\x04 half a zip")
+        raise RuntimeError("killed mid-write")
+    monkeypatch.setattr(D.np, "savez_compressed", dies_mid_write)
+    with pytest.raises(RuntimeError, match="mid-write"):
+        D.generate_dataset(path, episodes=1, seed0=6, noise=S.DemoNoise.off(), verbose=False)
+    np.testing.assert_array_equal(D.load_dataset(path)["obs"], before)
+    assert sorted(os.listdir(tmp_path)) == ["demos.json", "demos.npz"]
+
+
 def test_easy_dataset_replays_on_its_own_task(tmp_path):
     path = str(tmp_path / "easy.npz")
     D.generate_dataset(path, episodes=1, seed0=3, noise=S.DemoNoise.off(), verbose=False, task="easy")
