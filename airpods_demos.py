@@ -106,6 +106,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     arrays["meta_json"] = np.array(json.dumps(meta))
     d = os.path.dirname(os.path.abspath(out))
     os.makedirs(d, exist_ok=True)
+    out = out if out.endswith(".npz") else out + ".npz"   # np.savez's naming rule, as before the atomic write
     tmp = f"{out}.{os.getpid()}.tmp"           # atomic: a kill mid-write, or two runs generating at once, never
     try:                                         # leave a half-written file where the next run would read it
         with open(tmp, "wb") as f:
