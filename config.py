@@ -34,6 +34,8 @@ class Config:
     obs: str = "state"            # airpods observation: state (48-D) | relative (+ airpods_env.relative_features)
     obs_clip: float = 0.0         # clip the observation z-scores to [-obs_clip, obs_clip] (0: off; data.Normalizer)
     demo_noise: float = 1.0       # airpods: the scripted demonstrator's noise stds times this (DemoNoise.scaled)
+    max_steps: int = 0            # airpods: time limit of evaluation, online and disturbance episodes (0: the
+                                  # env's 60 s = 600 steps); shorter for quick checks and the tests
     # flow policy (dit.py)
     horizon: int = 30             # H
     ode_steps: int = 12           # T, Euler steps at inference
@@ -182,7 +184,7 @@ def parse_args(argv=None):
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
                  "horizon", "execute", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes",
                  "sarm_steps", "disturbance_trials", "dit_dim", "dit_depth", "dit_heads",
-                 "critic_hidden", "critic_warmup_on", "rollout_workers"):
+                 "critic_hidden", "critic_warmup_on", "rollout_workers", "max_steps"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     for name, (rule, _) in FLOAT_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None, help="finite" + (f", {rule}" if rule else ""))
@@ -215,7 +217,7 @@ def parse_args(argv=None):
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
                  and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}
-    may_be_zero = ("n_on", "n_warmup", "execute", "disturbance_trials", "critic_warmup_on")
+    may_be_zero = ("n_on", "n_warmup", "execute", "disturbance_trials", "critic_warmup_on", "max_steps")
     for k, v in overrides.items():
         flag = "--" + k.replace("_", "-")
         if type(v) is int and v < (0 if k in may_be_zero else 1):
@@ -234,6 +236,8 @@ def parse_args(argv=None):
         p.error("horizon must be positive, batch size >= 2, and dit_dim divisible by dit_heads")
     if cfg.env == "toy" and cfg.obs != "state":
         p.error("--obs is for --env airpods (the toy has one observation)")
+    if cfg.env == "toy" and cfg.max_steps:
+        p.error("--max-steps is for --env airpods (the toy's observation holds t / max_steps, so its limit is fixed)")
     if cfg.env == "toy" and cfg.demo_noise != 1.0:
         p.error("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
     if cfg.execute > cfg.horizon:

@@ -20,7 +20,7 @@ from sarm import chunk_reward
 
 
 # ============================================================================ environment specs
-# The trainer only sees this dict (ENVS[name](task, obs)): make() -> env with reset/step, demos(n, seed, data_dir)
+# The trainer only sees this dict (ENVS[name](task, obs, max_steps)): make() -> env with reset/step, demos(n, seed, data_dir)
 # -> episodes, stage_names, preset, time_in_obs (is a time-limit truncation observable? see chunk_episodes).  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
 # success (bool).  Per-stage evaluation reads info["stage_reached"] (stages reached at any time: retries
 # allowed) where the env has it, else info["stage_flags"].
@@ -74,19 +74,22 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     return eps
 
 
-def airpods_spec(task, obs="state"):
+def airpods_spec(task, obs="state", max_steps=0):
     A = airpods_env
     if obs not in ("state", "relative"):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
-    return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task),
+    limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)
+    return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task, max_steps=limit),
                 demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise, obs),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
-                make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task),
+                make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task, max_steps=limit),
                 media=lambda ep, out, label: airpods_demos.rollout_gif(ep, out, label, task))
 
 
-def toy_spec(task, obs="state"):
+def toy_spec(task, obs="state", max_steps=0):
+    if max_steps:
+        raise ValueError("--max-steps is for --env airpods (the toy's observation holds t / max_steps)")
     if task != "standard":
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
     if obs != "state":
@@ -101,12 +104,12 @@ def toy_demos(n, seed, noise=1.0):
     return toy_env.generate_demos(n, seed)
 
 
-ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, obs)
+ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, obs, max_steps)
 
 
 def env_spec(cfg):
     """The spec of a run's config (a Config or its saved namespace): its env, task difficulty and observation."""
-    return ENVS[cfg.env](cfg.task, cfg.obs)
+    return ENVS[cfg.env](cfg.task, cfg.obs, getattr(cfg, "max_steps", 0))   # runs saved before --max-steps: 0
 
 
 # ============================================================================ data

@@ -168,6 +168,7 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--rho", "0"], "0 < rho <= 1; got 0.0"),
                                       (["--r-fail", "inf"], "--r-fail must be finite; got inf"),
                                       (["--obs", "relative"], "--obs is for --env airpods"),
+                                      (["--max-steps", "50"], "--max-steps is for --env airpods"),
                                       (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
                                       (["--device", "cuda:7"], "CUDA is not available")])
 def test_bad_cli_input_gets_one_line_message(argv, msg):
@@ -245,8 +246,13 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4", "--rollout-every", "4",
                       "--rollout-episodes", "1", "--eval-episodes", "1", "--sarm-steps", "10", "--log-every", "2",
                       "--ckpt-every", "4", "--batch-size", "8", "--disturbance-trials", "2", "--execute", "5",
-                      "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+                      "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
     assert list(res) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
+    cfg, _ = train.parse_args(["--env", "airpods", "--max-steps", "40"])        # every episode stops at 40 steps
+    env, dist = data.env_spec(cfg)["make"](), data.env_spec(cfg)["make_disturbed"]("reopen")
+    assert (env.max_steps, dist.max_steps, data.env_spec(train.parse_args(["--env", "airpods"])[0])["make"]().max_steps) == \
+        (40, 40, 600)
+    assert json.load(open(os.path.join(run, "config.json")))["max_steps"] == 40    # --disturbance-table reuses it
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
     assert os.path.exists(tmp_path / "data" / "airpods_demos_easy_n3.npz")            # the preset's task
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
@@ -281,7 +287,7 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--obs", "relative", "--method", "bc", "--n-demos", "2", "--n-off", "4",
                       "--eval-episodes", "1", "--sarm-steps", "5", "--batch-size", "8", "--disturbance-trials", "0",
-                      "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+                      "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
     assert list(res) == ["BC"]
     cfg, norm, actor = load_policy(os.path.join(run, "policy_bc_offline.pt"))
     assert cfg.obs == "relative" and len(norm.obs_mean) == actor.cfg.state_dim == E.OBS_DIM + E.REL_DIM
@@ -396,7 +402,8 @@ def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
     args = [sys.executable, "train.py", "--env", "airpods", "--method", "flowdpg", "--n-demos", "3",
             "--n-off", "300", "--n-on", "200", "--n-sync", "50", "--rollout-episodes", "1", "--eval-episodes", "1",
             "--sarm-steps", "10", "--log-every", "10", "--ckpt-every", "20", "--batch-size", "8", "--horizon", "4",
-            "--execute", "2", "--disturbance-trials", "0", "--run-dir", run, "--data-dir", str(tmp_path / "data")]
+            "--execute", "2", "--disturbance-trials", "0", "--max-steps", "40", "--run-dir", run,
+            "--data-dir", str(tmp_path / "data")]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     logs = [open(tmp_path / f"out{i}.txt", "w+") for i in range(2)]           # files, not pipes: nothing blocks
     popen = lambda extra, log: subprocess.Popen(args + extra, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
