@@ -2,6 +2,7 @@
 FlowDPG's shift needs?
 
     python airpods_critic_check.py runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
+    python airpods_critic_check.py runs/RUN --steer 0 0.01 0.03 [--steer-dims right-xyz]    # (e) alone
 
 On the run's own offline chunks (o_t, x1 = a_{t:t+H}), all of them for (a), a fixed random subset of --n for
 (b)-(d), with the run's saved twin critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor, the trained
@@ -20,6 +21,12 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
       BPTT-DPG gradient (Eq. vanilla_dpg, App. A) under q_fn = min of the twin critics, as train.py uses.
   (d) on held-pod states of the insertion stages: the cosine between grad_a Q (summed over the chunk, right
       arm x, y, z, in metres of commanded motion) and the pod-to-pocket vector (xy and xyz) that the sim knows.
+  (e) with --steer C [C ...]: does grad_a Q help at the states the policy visits?  The deployed policy is
+      evaluated (--steer-episodes, the run's evaluation seeds) with every sampled chunk a shifted along the
+      critic's gradient, a + Delta, Delta = C ||a - x0|| g / (||g|| + eps), g = grad_a min_i Q(s, a): Eq.
+      (adaptive)'s shift with u = a - x0, applied at deployment instead of distilled.  C = 0 is the run's own
+      policy.  --steer-dims right-xyz shifts only the right arm's x, y, z entries.  This is a diagnostic of
+      the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
 import os
@@ -36,7 +43,7 @@ from data import chunk_episodes, env_spec
 from dit import VelocityField, sample_actions
 from flowdpg import FlowDPGConfig, adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from iql import IQLConfig, ValueHead
-from rollouts import make_policy, rollout
+from rollouts import evaluate, make_policy, rollout
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
 
@@ -140,6 +147,43 @@ def policy_attempts(cfg, norm, actor, head, n, seed):
               f"{auc(ga, fa):.3f} | {auc(g20, f20):.3f}")
 
 
+def steered_sampler(actor, head, ode_steps, c, eps, dims=None):
+    """(e) The deployed chunk shifted along the critic's action gradient: sampler(s, x0) -> a + Delta with
+    Delta = c ||a - x0|| g / (||g|| + eps) (flowdpg.adaptive_shift), g = grad_a min_i Q(s, a) restricted to
+    the action entries dims (None: all).  c = 0 returns the ODE solve unchanged."""
+    def sampler(s, x0):
+        with torch.no_grad():
+            a = sample_actions(actor, s, ode_steps, x0=x0)
+        if c == 0:
+            return a
+        g = q_gradient(lambda s_, a_: head.q_min(s_, a_), s, a)
+        if dims is not None:
+            keep = torch.zeros(a.shape[-1], dtype=a.dtype, device=a.device)
+            keep[list(dims)] = 1
+            g = g * keep
+        return a + adaptive_shift(g, a - x0, c, eps, True)
+    return sampler
+
+
+STEER_DIMS = {"all": None, "right-xyz": (5, 6, 7)}       # action entries (airpods_env: per arm dx, dy, dz, dyaw, grip)
+
+
+def steer_table(cfg, norm, actor, head, cs, n, dims):
+    """(e) Overall, Avg and per-stage success of the deployed policy with its chunks steered by c, for each c."""
+    spec = env_spec(cfg)
+    print(f"(e) deployment steered along grad_a Q ({dims} action entries), {n} episodes each, the run's "
+          f"evaluation seeds: c | Overall | Avg | {' | '.join(spec['stage_names'])}")
+    out = {}
+    for c in cs:
+        sampler = steered_sampler(actor, head, cfg.ode_steps, c, cfg.eps, STEER_DIMS[dims])
+        res, _ = evaluate(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed), sampler),
+                          n, cfg.seed)
+        out[c] = res
+        print(f"    {c:g} | {res['success']:.0%} | {res['avg']:.0%} | " +
+              " | ".join(f"{res['stage/' + k]:.0%}" for k in spec["stage_names"]), flush=True)
+    return out
+
+
 def auc(pos, neg):
     """P(pos > neg) + 0.5 P(tie), Mann-Whitney."""
     if len(pos) == 0 or len(neg) == 0:
@@ -155,9 +199,18 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=2048, help="random dataset chunks for (b)-(d)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rollouts", type=int, default=0, help="(a') also roll out the run's policy this many episodes")
+    p.add_argument("--steer", type=float, nargs="+", default=None, metavar="C",
+                   help="(e) also evaluate the deployed policy with its chunks shifted by C along grad_a Q (C >= 0)")
+    p.add_argument("--steer-episodes", type=int, default=50)
+    p.add_argument("--steer-dims", choices=sorted(STEER_DIMS), default="all")
     a = p.parse_args(argv)
+    if a.steer is not None and (a.steer_episodes < 1 or not all(np.isfinite(c) and c >= 0 for c in a.steer)):
+        raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {a.steer} and {a.steer_episodes}")
     torch.manual_seed(a.seed)
     cfg, norm, ema, raw, head = load_run(a.run, a.phase)
+    if a.steer is not None:                     # (e) alone: it is the slow part (an evaluation per C)
+        steer_table(cfg, norm, ema, head, a.steer, a.steer_episodes, a.steer_dims)
+        return 0
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
     demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)

@@ -1,0 +1,34 @@
+"""airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q by Eq. (adaptive)."""
+import torch
+import torch.nn as nn
+
+from airpods_critic_check import steered_sampler
+from dit import DiTConfig, VelocityField, sample_actions
+from iql import IQLConfig, ValueHead
+
+B, H, A, S, T = 4, 3, 10, 6, 4
+
+
+def test_steered_chunk_moves_along_the_critic_gradient_by_c_times_the_chunk_norm():
+    torch.manual_seed(0)
+    actor = VelocityField(DiTConfig(horizon=H, action_dim=A, state_dim=S, dim=32, depth=1, heads=2)).eval()
+    with torch.no_grad():                                  # its zero-initialised output layers give v = 0
+        for p in actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    head = ValueHead(S, H * A, IQLConfig(hidden=8, layers=1))
+    head.q1 = head.q2 = nn.Linear(S + H * A, 1)            # linear critic: grad_a Q is its action weights
+    w = head.q1.weight[0, S:].detach().view(H, A)
+    s, x0 = torch.randn(B, S), torch.randn(B, H, A)
+    plain = sample_actions(actor, s, T, x0=x0)
+    assert (plain - x0).flatten(1).norm(dim=1).min() > 0.1
+    torch.testing.assert_close(steered_sampler(actor, head, T, 0.0, 1e-6)(s, x0), plain)   # c = 0: the policy
+    d = steered_sampler(actor, head, T, 0.1, 1e-6)(s, x0) - plain
+    norm = lambda x: x.flatten(1).norm(dim=1)
+    torch.testing.assert_close(norm(d), 0.1 * norm(plain - x0), rtol=1e-4, atol=1e-6)
+    cos = torch.nn.functional.cosine_similarity(d.flatten(1), w.flatten().expand(B, -1), dim=1)
+    torch.testing.assert_close(cos, torch.ones(B), rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        assert (head.q_min(s, plain + d) > head.q_min(s, plain)).all()
+    d = steered_sampler(actor, head, T, 0.1, 1e-6, dims=(5, 6, 7))(s, x0) - plain        # right arm x, y, z only
+    assert d[:, :, [0, 1, 2, 3, 4, 8, 9]].abs().max() == 0 and (d[:, :, 5:8].abs() > 0).all()
+    torch.testing.assert_close(norm(d), 0.1 * norm(plain - x0), rtol=1e-4, atol=1e-6)
