@@ -42,8 +42,9 @@ from checkpoints import load_policy, safe_load
 from data import chunk_episodes, env_spec
 from dit import VelocityField, sample_actions
 from flowdpg import FlowDPGConfig, adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
-from iql import IQLConfig, ValueHead
+from iql import ValueHead
 from rollouts import evaluate, make_policy, rollout
+from train import iql_cfg
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
 
@@ -57,8 +58,7 @@ def load_run(run, phase):
     if cfg.env != "airpods":
         raise ValueError(f"{run} is a {cfg.env} run; this check is for airpods runs")
     st = safe_load(path, "saved policy")
-    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low),
-                     IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden, cfg.critic_layers))
+    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low), iql_cfg(cfg))
     head.load_state_dict(st["head"])
     raw = None
     ck = os.path.join(run, f"ckpt_{phase}.pt")

@@ -59,6 +59,7 @@ class Config:
     rho: float = 0.005
     critic_hidden: int = 512
     critic_layers: int = 3
+    critic_layer_norm: bool = False   # LayerNorm in the hidden layers of V and the critics (not in the paper)
     # reward (sarm.py); oracle_reward uses the env's own reward instead of SARM
     beta_stage: float = 1.0
     r_success: float = 5.0
@@ -190,6 +191,8 @@ def parse_args(argv=None):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None, help="finite" + (f", {rule}" if rule else ""))
     p.add_argument("--freeze-state-embed-online", action="store_true",
                    help="online phase: keep the DiT's state MLP (s_embed) fixed, as Algorithm 1 keeps the backbone")
+    p.add_argument("--critic-layer-norm", action=argparse.BooleanOptionalAction, default=None,
+                   help="a LayerNorm in each hidden layer of V and the twin critics (not in the paper; issue 9)")
     p.add_argument("--no-cons", action="store_true", help="ablation: drop Eq. (cons)")
     p.add_argument("--no-adaptive", action="store_true", help="ablation: raw alpha*g instead of Eq. (adaptive)")
     p.add_argument("--no-progress", action="store_true", help="reward ablation: drop the progress term of Eq. (chunkreward)")

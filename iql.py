@@ -9,6 +9,7 @@
 
 Shapes: s (B, S); the critics take s and the flattened chunk (B, H * A); r, done (B,).
 Defaults follow the paper's table: tau 0.7, gamma 0.99, rho 0.005, MLPs of 3 hidden layers of width 512.
+layer_norm (off by default, not in the paper) puts a LayerNorm in each hidden layer of V and both critics.
 """
 import copy
 from dataclasses import dataclass
@@ -24,12 +25,14 @@ class IQLConfig:
     rho: float = 0.005      # EMA rate of the target critics
     hidden: int = 512       # MLP width
     layers: int = 3         # MLP hidden layers
+    layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm, issue 9)
 
 
-def mlp(inp, hidden, layers, out=1):
+def mlp(inp, hidden, layers, out=1, layer_norm=False):
+    """layers x (Linear -> [LayerNorm] -> ReLU) -> Linear(out)."""
     mods, d = [], inp
     for _ in range(layers):
-        mods += [nn.Linear(d, hidden), nn.ReLU()]
+        mods += [nn.Linear(d, hidden)] + ([nn.LayerNorm(hidden)] if layer_norm else []) + [nn.ReLU()]
         d = hidden
     return nn.Sequential(*mods, nn.Linear(d, out))
 
@@ -40,9 +43,9 @@ class ValueHead(nn.Module):
     def __init__(self, state_dim, chunk_dim, cfg: IQLConfig):
         super().__init__()
         self.state_dim, self.chunk_dim = state_dim, chunk_dim
-        self.v = mlp(state_dim, cfg.hidden, cfg.layers)
-        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers)
-        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers)
+        self.v = mlp(state_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
+        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
+        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
         self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in [*self.q1_target.parameters(), *self.q2_target.parameters()]:
             p.requires_grad_(False)

@@ -95,8 +95,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
         actor = copy.deepcopy(base).train()
     else:
         actor = (baselines.make_recap_actor(dcfg) if method == "recap" else VelocityField(dcfg)).to(cfg.device)
-    head = ValueHead(obs_dim, cfg.horizon * act_dim, IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden,
-                                                               cfg.critic_layers)).to(cfg.device)
+    head = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device)
     opt_a = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay, fused=True)
     critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
     opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay, fused=True)
@@ -105,6 +104,13 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
         if method in baselines.METHODS else {}
     return Agent(actor, head, opt_a, opt_c, method, ema, extra, bcfg, CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon))
+
+
+def iql_cfg(cfg):
+    """The value head's configuration of a run (a Config or a saved one; runs saved before --critic-layer-norm
+    have none)."""
+    return IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden, cfg.critic_layers,
+                     getattr(cfg, "critic_layer_norm", False))
 
 
 def chunk_sampler(ag, pol, extra, cfg):

@@ -3,6 +3,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+import train
 from iql import IQLConfig, ValueHead, bootstrap_target, critic_loss, ema_update, expectile_loss, value_loss
 
 
@@ -87,3 +88,14 @@ def test_bootstrap_uses_gamma_power_h_and_terminals():
     q1, q2 = head.q_both(s, a)
     expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
     torch.testing.assert_close(critic_loss(head, s, a, r, s, done, 0.9, 5), expected)
+
+
+def test_critic_layer_norm_puts_one_layernorm_in_each_hidden_layer():
+    plain, ln = (ValueHead(3, 4, IQLConfig(hidden=8, layers=2, layer_norm=f)) for f in (False, True))
+    count = lambda net: sum(isinstance(m, torch.nn.LayerNorm) for m in net)
+    assert [count(n) for n in (plain.v, plain.q1, plain.q2)] == [0, 0, 0]
+    assert [count(n) for n in (ln.v, ln.q1, ln.q2, ln.q1_target, ln.q2_target)] == [2] * 5
+    s, a = torch.randn(5, 3), torch.randn(5, 4)
+    assert ln.q_min(s, a).shape == (5,) and ln.value(s).shape == (5,)
+    cfg, _ = train.parse_args(["--env", "toy", "--critic-layer-norm"])
+    assert train.iql_cfg(cfg).layer_norm and not train.iql_cfg(train.parse_args(["--env", "toy"])[0]).layer_norm
