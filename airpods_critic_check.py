@@ -25,7 +25,7 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
       evaluated (--steer-episodes, the run's evaluation seeds) with every sampled chunk a shifted along the
       critic's gradient, a + Delta, Delta = C ||a - x0|| g / (||g|| + eps), g = grad_a min_i Q(s, a): Eq.
       (adaptive)'s shift with u = a - x0, applied at deployment instead of distilled.  C = 0 is the run's own
-      policy.  --steer-dims right-xyz shifts only the right arm's x, y, z entries.  This is a diagnostic of
+      policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries.  This is a diagnostic of
       the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
@@ -165,7 +165,8 @@ def steered_sampler(actor, head, ode_steps, c, eps, dims=None):
     return sampler
 
 
-STEER_DIMS = {"all": None, "right-xyz": (5, 6, 7)}       # action entries (airpods_env: per arm dx, dy, dz, dyaw, grip)
+STEER_DIMS = {"all": None, "right-xyz": (5, 6, 7), "left-xyz": (0, 1, 2), "grippers": (4, 9)}   # action entries
+# (airpods_env: left arm dx, dy, dz, dyaw, grip, then the right arm's)
 
 
 def steer_table(cfg, norm, actor, head, cs, n, dims):
