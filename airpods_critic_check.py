@@ -25,8 +25,8 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
       evaluated (--steer-episodes, the run's evaluation seeds) with every sampled chunk a shifted along the
       critic's gradient, a + Delta, Delta = C ||a - x0|| g / (||g|| + eps), g = grad_a min_i Q(s, a): Eq.
       (adaptive)'s shift with u = a - x0, applied at deployment instead of distilled.  C = 0 is the run's own
-      policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries.  This is a diagnostic of
-      the critic, not a method: FlowDPG's policy stays a pure ODE solve.
+      policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries.  This is a
+      diagnostic of the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
 import os
