@@ -109,7 +109,7 @@ ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, ob
 
 def env_spec(cfg):
     """The spec of a run's config (a Config or its saved namespace): its env, task difficulty and observation."""
-    return ENVS[cfg.env](cfg.task, cfg.obs, getattr(cfg, "max_steps", 0))   # runs saved before --max-steps: 0
+    return ENVS[cfg.env](cfg.task, cfg.obs, getattr(cfg, "max_steps", 0))   # a namespace without it: 0
 
 
 # ============================================================================ data

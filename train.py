@@ -107,8 +107,8 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
 
 
 def iql_cfg(cfg):
-    """The value head's configuration of a run (a Config or a saved one; runs saved before --critic-layer-norm
-    have none)."""
+    """The value head's configuration of a run's config (a Config, or a saved run's namespace; one without the
+    layer-norm field gets its default, off)."""
     return IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden, cfg.critic_layers,
                      getattr(cfg, "critic_layer_norm", False))
 
