@@ -201,7 +201,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rollouts", type=int, default=0, help="(a') also roll out the run's policy this many episodes")
     p.add_argument("--steer", type=float, nargs="+", default=None, metavar="C",
-                   help="(e) also evaluate the deployed policy with its chunks shifted by C along grad_a Q (C >= 0)")
+                   help="(e) only: evaluate the deployed policy with its chunks shifted by C along grad_a Q (C >= 0)")
     p.add_argument("--steer-episodes", type=int, default=50)
     p.add_argument("--steer-dims", choices=sorted(STEER_DIMS), default="all")
     a = p.parse_args(argv)
@@ -209,11 +209,11 @@ def main(argv=None):
         raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {a.steer} and {a.steer_episodes}")
     torch.manual_seed(a.seed)
     cfg, norm, ema, raw, head = load_run(a.run, a.phase)
+    if cfg.method == "bc":
+        print("note: a BC run trains no critic; its critics are the initial weights")
     if a.steer is not None:                     # (e) alone: it is the slow part (an evaluation per C)
         steer_table(cfg, norm, ema, head, a.steer, a.steer_episodes, a.steer_dims)
         return 0
-    if cfg.method == "bc":
-        print("note: a BC run trains no critic; its critics are the initial weights")
     demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
