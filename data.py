@@ -20,8 +20,9 @@ from sarm import chunk_reward
 
 
 # ============================================================================ environment specs
-# The trainer only sees this dict (ENVS[name](task, obs, max_steps)): make() -> env with reset/step, demos(n, seed, data_dir)
-# -> episodes, stage_names, preset, time_in_obs (is a time-limit truncation observable? see chunk_episodes).  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
+# The trainer only sees this dict (ENVS[name](task, obs, max_steps)): make() -> env with reset/step,
+# demos(n, seed, data_dir) -> episodes, stage_names, preset, time_in_obs (is a time-limit truncation observable?
+# see chunk_episodes).  An episode is a dict: obs (L+1, O), actions (L, A), stage (L+1,), progress (L+1,),
 # success (bool).  Per-stage evaluation reads info["stage_reached"] (stages reached at any time: retries
 # allowed) where the env has it, else info["stage_flags"].
 def stage_time_progress(stage, n_stages):
