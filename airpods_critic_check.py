@@ -41,10 +41,10 @@ from airpods_scripted import DemoNoise, demo_script
 from checkpoints import load_policy, safe_load
 from data import chunk_episodes, env_spec
 from dit import VelocityField, sample_actions
-from flowdpg import FlowDPGConfig, adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
+from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from iql import ValueHead
 from rollouts import evaluate, make_policy, rollout
-from train import iql_cfg
+from train import flowdpg_cfg, iql_cfg
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
 
@@ -242,7 +242,7 @@ def main(argv=None):
     # (b) Q-discrepancy and the shift's Q gain on a random subset
     idx = torch.randperm(len(s_all))[:a.n]
     s, x1 = s_all[idx], x_all[idx]
-    fcfg = FlowDPGConfig(cfg.alpha, cfg.eps, cfg.lambda_max, cfg.n_warmup, cfg.mu_cons, cfg.use_cons, cfg.adaptive)
+    fcfg = flowdpg_cfg(cfg)
     rows = []
     for name, actor in (("EMA (deployed)", ema),) + ((("raw (trained)", raw),) if raw is not None else ()):
         with torch.no_grad():
