@@ -87,7 +87,7 @@ def open_run_dir(run, cfg, defaults, resume):
     if resume and os.path.exists(path):
         saved = json.load(open(path))
         diff = {k: (saved.get(k, defaults[k]), v) for k, v in cfg.items()
-                if k not in ("resume", "run_dir", "data_dir", "device") and saved.get(k, defaults[k]) != v}
+                if k not in ("resume", "run_dir", "data_dir", "device", "plots") and saved.get(k, defaults[k]) != v}
         if diff:
             raise ValueError(f"--resume with a config that differs from {path}: {diff}")
     elif os.path.exists(os.path.join(run, "metrics.jsonl")) and not resume:

@@ -98,6 +98,7 @@ class Config:
     diag_every: int = 100         # cosine(FlowDPG direction, BPTT-DPG gradient), toy only
     ckpt_every: int = 500
     resume: bool = False
+    plots: bool = True            # the run's figures and GIF (reports.write_run_plots); --no-plots skips them
 
 
 PRESETS = {
@@ -174,6 +175,8 @@ def parse_args(argv=None):
                    help="airpods observation: state (48-D, default) or relative (the state and 49 object-relative "
                         "features, airpods_env.relative_features)")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--no-plots", action="store_true",
+                   help="skip the run's figures and GIF (the tables, metrics and policies are written as always)")
     p.add_argument("--eval-only", metavar="POLICY", default=None,
                    help="evaluate a saved run folder's policy_<phase>.pt without training")
     p.add_argument("--disturbance", choices=airpods_env.DISTURBANCES, default=None,
@@ -214,7 +217,7 @@ def parse_args(argv=None):
                         "notices within a second and exits")
     a = p.parse_args(argv)
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
-                 resume=a.resume, use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward,
+                 resume=a.resume, plots=not a.no_plots, use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward,
                  use_progress=not a.no_progress, use_stage=not a.no_stage, use_terminal=not a.no_terminal,
                  freeze_state_embed_online=a.freeze_state_embed_online)
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])

@@ -400,7 +400,8 @@ def run_one(cfg):
     if WORLD.rank:
         return results
     write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
-    write_run_plots(run, cfg, spec, rollouts, policies, {NAMES[m]: ag for m, ag in agents.items()}, sarm, norm)
+    if cfg.plots:
+        write_run_plots(run, cfg, spec, rollouts, policies, {NAMES[m]: ag for m, ag in agents.items()}, sarm, norm)
     off, on = "FlowDPG (offline)", "FlowDPG (+online)"                 # Table q2_disturbance is FlowDPG's
     if "make_disturbed" in spec and cfg.disturbance_trials and off in actors and on in actors:
         disturbance_table(spec, {"Offline": actors[off], "+Online": actors[on]}, norm, cfg, cfg.disturbance_trials, run)

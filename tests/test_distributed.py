@@ -111,7 +111,7 @@ def test_torchrun_toy_with_two_rollout_workers_then_resume(tmp_path):
     run = str(tmp_path / "run")
     args = ["--env", "toy", "--n-off", "60", "--n-on", "60", "--n-sync", "20", "--eval-episodes", "4",
             "--sarm-steps", "50", "--n-demos", "40", "--log-every", "10", "--ckpt-every", "20", "--run-dir", run,
-            "--async-rollouts", "--rollout-workers", "2"]
+            "--async-rollouts", "--rollout-workers", "2", "--no-plots"]
     p = torchrun(args)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "[world] world size 2 (gloo)" in p.stdout

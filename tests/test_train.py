@@ -21,7 +21,8 @@ import train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env", "toy", "--n-off", "20", "--n-on", "10", "--n-sync", "5", "--n-warmup", "5", "--n-demos", "12",
         "--eval-episodes", "3", "--sarm-steps", "20", "--log-every", "5", "--diag-every", "5", "--ckpt-every", "10",
-        "--rollout-every", "5", "--rollout-episodes", "2", "--batch-size", "16"]
+        "--rollout-every", "5", "--rollout-episodes", "2", "--batch-size", "16", "--no-plots"]
+WITH_PLOTS = [x for x in TINY if x != "--no-plots"]      # the tests that check the figures (plotting is ~10 s)
 
 
 def read_metrics(run):
@@ -30,7 +31,7 @@ def read_metrics(run):
 
 def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     run = str(tmp_path / "run")
-    results = train.main(TINY + ["--run-dir", run])
+    results = train.main(WITH_PLOTS + ["--run-dir", run])
     assert list(results) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
     for r in results.values():
         assert set(r) == {"stage/key", "stage/gate", "stage/goal", "avg", "success", "return"}
@@ -53,7 +54,7 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     assert "FlowDPG (+online)" in open(os.path.join(run, "results.md")).read()
     assert len({r["phase"] for r in rows}) == 4                                              # sarm + 3 phases
     with pytest.raises(ValueError, match="already holds a run"):
-        train.main(TINY + ["--run-dir", run])                                                # nothing overwritten
+        train.main(WITH_PLOTS + ["--run-dir", run])                                          # nothing overwritten
     # --eval-only: the saved policy, evaluated again without training, gives the same numbers
     again = train.main(["--eval-only", os.path.join(run, "policy_flowdpg_online.pt")])
     assert again["flowdpg_online"] == pytest.approx(results["FlowDPG (+online)"])
@@ -118,10 +119,12 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     run = str(tmp_path / "run")
     args = TINY + ["--method", "flowdpg", "--ckpt-every", "1000", "--run-dir", run]
     train.main(args)
+    assert os.path.exists(os.path.join(run, "results.md")) and not os.path.exists(os.path.join(run, "curves.png"))
     os.remove(os.path.join(run, "ckpt_flowdpg_online.pt"))           # as if killed before its first checkpoint
-    train.main(args + ["--resume"])
+    train.main([x for x in args if x != "--no-plots"] + ["--resume"])  # --no-plots may change on resume
     steps = [r["step"] for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
     assert steps == [5, 10]
+    assert os.path.getsize(os.path.join(run, "curves.png")) > 0
 
 
 def test_seed_summary_prints_the_paired_difference(tmp_path):
@@ -171,13 +174,25 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--max-steps", "50"], "--max-steps is for --env airpods"),
                                       (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
                                       (["--device", "cuda:7"], "CUDA is not available")])
-def test_bad_cli_input_gets_one_line_message(argv, msg):
+def test_bad_cli_input_gets_one_line_message(argv, msg, capsys):
+    """In process (each python start costs ~5 s); the next test runs the command line itself."""
     if "cuda" in argv[-1] and torch.cuda.is_available():
         pytest.skip("CUDA present")
-    out = subprocess.run([sys.executable, "train.py", *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2
-    assert msg in out.stderr.strip().splitlines()[-1]
-    assert "Traceback" not in out.stderr
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and msg in err, err
+
+
+def test_bad_cli_input_from_the_command_line(tmp_path):
+    """python train.py with a bad flag: exit 2, one line, no traceback, and no run folder made."""
+    run = str(tmp_path / "run")
+    out = subprocess.run([sys.executable, "train.py", "--n-off", "-3", "--run-dir", run], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1] == "train.py: error: --n-off must be positive, got -3 (see python train.py --help)"
+    assert not os.path.exists(run)
 
 
 def test_paper_hyperparameters_and_reward_ablations_have_flags():
@@ -287,7 +302,7 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--obs", "relative", "--method", "bc", "--n-demos", "2", "--n-off", "4",
                       "--eval-episodes", "1", "--sarm-steps", "5", "--batch-size", "8", "--disturbance-trials", "0",
-                      "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
+                      "--max-steps", "40", "--no-plots", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
     assert list(res) == ["BC"]
     cfg, norm, actor = load_policy(os.path.join(run, "policy_bc_offline.pt"))
     assert cfg.obs == "relative" and len(norm.obs_mean) == actor.cfg.state_dim == E.OBS_DIM + E.REL_DIM
