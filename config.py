@@ -60,6 +60,7 @@ class Config:
     critic_hidden: int = 512
     critic_layers: int = 3
     critic_layer_norm: bool = False   # LayerNorm in the hidden layers of V and the critics (not in the paper)
+    critic_dropout: float = 0.0   # Dropout in the critics' hidden layers, in their own losses only (not in the paper)
     # reward (sarm.py); oracle_reward uses the env's own reward instead of SARM
     beta_stage: float = 1.0
     r_success: float = 5.0
@@ -141,6 +142,7 @@ FLOAT_FLAGS = {
     "online_ratio": ("0 <= online_ratio <= 1", lambda x: 0 <= x <= 1),
     "demo_noise": ("demo_noise > 0", lambda x: x > 0),
     "obs_clip": ("obs_clip >= 0 (0: off)", lambda x: x >= 0),
+    "critic_dropout": ("0 <= critic_dropout < 1", lambda x: 0 <= x < 1),
 }
 
 

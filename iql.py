@@ -10,6 +10,10 @@
 Shapes: s (B, S); the critics take s and the flattened chunk (B, H * A); r, done (B,).
 Defaults follow the paper's table: tau 0.7, gamma 0.99, rho 0.005, MLPs of 3 hidden layers of width 512.
 layer_norm (off by default, not in the paper) puts a LayerNorm in each hidden layer of V and both critics.
+dropout (0 by default, not in the paper; with layer_norm it is DroQ's critic, Hiraoka et al. 2022) puts a Dropout
+after each hidden Linear of both critics and their targets.  It acts only while the head is in train mode, which
+train.update sets for the critic's own losses (Eqs. vloss, qloss) alone: the actor's gradient, the baselines'
+weights, the plots and the checks read the head in eval mode, the deterministic critic.
 """
 import copy
 from dataclasses import dataclass
@@ -26,13 +30,15 @@ class IQLConfig:
     hidden: int = 512       # MLP width
     layers: int = 3         # MLP hidden layers
     layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm, issue 9)
+    dropout: float = 0.0      # Dropout after each hidden Linear of the critics (not in the paper; --critic-dropout)
 
 
-def mlp(inp, hidden, layers, out=1, layer_norm=False):
-    """layers x (Linear -> [LayerNorm] -> ReLU) -> Linear(out)."""
+def mlp(inp, hidden, layers, out=1, layer_norm=False, dropout=0.0):
+    """layers x (Linear -> [Dropout] -> [LayerNorm] -> ReLU) -> Linear(out)."""
     mods, d = [], inp
     for _ in range(layers):
-        mods += [nn.Linear(d, hidden)] + ([nn.LayerNorm(hidden)] if layer_norm else []) + [nn.ReLU()]
+        mods += ([nn.Linear(d, hidden)] + ([nn.Dropout(dropout)] if dropout > 0 else [])
+                 + ([nn.LayerNorm(hidden)] if layer_norm else []) + [nn.ReLU()])
         d = hidden
     return nn.Sequential(*mods, nn.Linear(d, out))
 
@@ -44,8 +50,8 @@ class ValueHead(nn.Module):
         super().__init__()
         self.state_dim, self.chunk_dim = state_dim, chunk_dim
         self.v = mlp(state_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
-        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
-        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
+        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm, dropout=cfg.dropout)
+        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm, dropout=cfg.dropout)
         self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in [*self.q1_target.parameters(), *self.q2_target.parameters()]:
             p.requires_grad_(False)

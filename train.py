@@ -95,7 +95,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
         actor = copy.deepcopy(base).train()
     else:
         actor = (baselines.make_recap_actor(dcfg) if method == "recap" else VelocityField(dcfg)).to(cfg.device)
-    head = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device)
+    head = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device).eval()  # train mode: update()
     opt_a = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay, fused=True)
     critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
     opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay, fused=True)
@@ -107,10 +107,10 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
 
 
 def iql_cfg(cfg):
-    """The value head's configuration of a run's config (a Config, or a saved run's namespace; one without the
-    layer-norm field gets its default, off)."""
+    """The value head's configuration of a run's config (a Config, or a saved run's namespace; one older than
+    the layer-norm or dropout field gets its default, off)."""
     return IQLConfig(cfg.tau, cfg.gamma, cfg.rho, cfg.critic_hidden, cfg.critic_layers,
-                     getattr(cfg, "critic_layer_norm", False))
+                     getattr(cfg, "critic_layer_norm", False), getattr(cfg, "critic_dropout", 0.0))
 
 
 def chunk_sampler(ag, pol, extra, cfg):
@@ -180,7 +180,9 @@ def update(ag: Agent, b, cfg, k, diagnostics=True, actor=True):
     m = actor_step(ag, b, cfg, k, diagnostics) if actor else {}
     # ---- critics: Eqs. (vloss), (qloss); BC has no critic
     if ag.method != "bc":
+        ag.head.train()                     # --critic-dropout acts in these two losses only (iql.py)
         lv, lq = (ag.critic_fwd or ag.critic_obj)(b["s"], b["a"], b["r"], b["s_next"], b["done"])
+        ag.head.eval()
         ag.opt_critic.zero_grad(set_to_none=True)
         (lv + lq).backward()
         torch.nn.utils.clip_grad_norm_(ag.opt_critic.param_groups[0]["params"], cfg.grad_clip)
