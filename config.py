@@ -219,9 +219,9 @@ def parse_args(argv=None):
                         "notices within a second and exits")
     a = p.parse_args(argv)
     cfg = Config(env=a.env, method=a.method, seed=a.seed, device=a.device, run_dir=a.run_dir, data_dir=a.data_dir,
-                 resume=a.resume, plots=not a.no_plots, use_cons=not a.no_cons, adaptive=not a.no_adaptive, oracle_reward=a.oracle_reward,
-                 use_progress=not a.no_progress, use_stage=not a.no_stage, use_terminal=not a.no_terminal,
-                 freeze_state_embed_online=a.freeze_state_embed_online)
+                 resume=a.resume, plots=not a.no_plots, use_cons=not a.no_cons, adaptive=not a.no_adaptive,
+                 oracle_reward=a.oracle_reward, use_progress=not a.no_progress, use_stage=not a.no_stage,
+                 use_terminal=not a.no_terminal, freeze_state_embed_online=a.freeze_state_embed_online)
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
                  and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}

@@ -1,4 +1,6 @@
 """iql.py: Eq. (vloss) expectile, Eq. (qloss) bootstrap, EMA targets."""
+import copy
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -104,7 +106,7 @@ def test_critic_layer_norm_puts_one_layernorm_in_each_hidden_layer():
 def test_critic_dropout_acts_in_the_critic_losses_only():
     """--critic-dropout: a Dropout after each hidden Linear of both critics and their targets (none in V).  The
     agent's head stays in eval mode (deterministic Q for the actor's gradient) except inside update's critic
-    losses, where the dropout draws: two evaluations of one critic loss then differ."""
+    losses, where the dropout draws: one batch under two seeds gives two different critic steps."""
     cfg, _ = train.parse_args(["--env", "toy", "--critic-dropout", "0.5", "--critic-hidden", "16"])
     ag = train.make_agent(cfg, 5, 2, "flowdpg")
     count = lambda net: sum(isinstance(m, torch.nn.Dropout) for m in net)
@@ -116,17 +118,17 @@ def test_critic_dropout_acts_in_the_critic_losses_only():
     assert not torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))           # train mode: the dropout draws
     ag.head.eval()
     b = {"s": s, "a": a, "r": torch.randn(32), "s_next": torch.randn(32, 5), "done": torch.zeros(32)}
-    import copy
     twin = copy.deepcopy(ag)
     for agent, seed in ((ag, 1), (twin, 2)):       # one batch, two dropout draws: the critics' steps differ
         torch.manual_seed(seed)
         train.update(agent, b, cfg, 1, diagnostics=False)
     assert not ag.head.training                                                # update leaves it in eval mode
     assert not torch.equal(ag.head.q1[0].weight, twin.head.q1[0].weight)
-    plain = train.make_agent(train.parse_args(["--env", "toy", "--critic-hidden", "16"])[0], 5, 2, "flowdpg")
+    plain_cfg, _ = train.parse_args(["--env", "toy", "--critic-hidden", "16"])
+    plain = train.make_agent(plain_cfg, 5, 2, "flowdpg")
     twin = copy.deepcopy(plain)
     for agent, seed in ((plain, 1), (twin, 2)):    # without dropout the critic's step draws nothing
         torch.manual_seed(seed)
-        train.update(agent, b, cfg, 1, diagnostics=False)
+        train.update(agent, b, plain_cfg, 1, diagnostics=False)
     assert torch.equal(plain.head.q1[0].weight, twin.head.q1[0].weight)
-    assert train.iql_cfg(cfg).dropout == 0.5 and train.iql_cfg(train.parse_args(["--env", "toy"])[0]).dropout == 0
+    assert train.iql_cfg(cfg).dropout == 0.5 and train.iql_cfg(plain_cfg).dropout == 0
