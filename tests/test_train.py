@@ -117,11 +117,11 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     """A run killed in a phase before that phase's first checkpoint: on --resume the phase starts over, and the
     lines it had logged are not left beside the new ones."""
     run = str(tmp_path / "run")
-    args = TINY + ["--method", "flowdpg", "--ckpt-every", "1000", "--run-dir", run]
-    train.main(args)
+    extra = ["--method", "flowdpg", "--ckpt-every", "1000", "--run-dir", run]
+    train.main(TINY + extra)
     assert os.path.exists(os.path.join(run, "results.md")) and not os.path.exists(os.path.join(run, "curves.png"))
     os.remove(os.path.join(run, "ckpt_flowdpg_online.pt"))           # as if killed before its first checkpoint
-    train.main([x for x in args if x != "--no-plots"] + ["--resume"])  # --no-plots may change on resume
+    train.main(WITH_PLOTS + extra + ["--resume"])                    # --no-plots may change on resume
     steps = [r["step"] for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
     assert steps == [5, 10]
     assert os.path.getsize(os.path.join(run, "curves.png")) > 0
