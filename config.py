@@ -183,8 +183,10 @@ def parse_args(argv=None):
                    help="evaluate a saved run folder's policy_<phase>.pt without training")
     p.add_argument("--disturbance", choices=airpods_env.DISTURBANCES, default=None,
                    help="with --eval-only on airpods: one disturbance family")
-    p.add_argument("--summarize", metavar="DIR", default=None,
-                   help="mean ± std table of finished runs DIR/s<seed>/ (e.g. seeds run in parallel with --run-dir)")
+    p.add_argument("--summarize", metavar="DIR", nargs="+", default=None,
+                   help="mean ± std table of finished runs DIR/s<seed>/ (e.g. seeds run in parallel with --run-dir); "
+                        "or one RUN[,RUN ...] per seed, each seed's run folders merged (one method per folder), "
+                        "the table written to --run-dir (default runs/summary)")
     p.add_argument("--disturbance-table", metavar="RUN", default=None,
                    help="Table q2_disturbance (all families, offline vs +online) for a finished airpods run folder")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",

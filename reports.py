@@ -264,6 +264,47 @@ def summarize_dir(base):
     return all_res
 
 
+SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed")   # fields that do not name a variant
+
+
+def summarize_runs(seed_groups, out_dir):
+    """--summarize RUN[,RUN ...] per seed: the seeds table of runs made one method per folder.  Each argument is
+    one seed: its folders' results.json rows are merged, in the order given.  A row name met again keeps both:
+    identical results (an offline phase re-evaluated in a resumed copy) are kept once; otherwise the later one
+    is named by the config fields in which its run differs from the earlier one's (e.g. "FlowDPG (offline)
+    [alpha=0.0]").  Every seed must give the same rows, and its folders the same seed, env, task and episodes."""
+    per_seed, seeds, env_of = [], [], None
+    for group in seed_groups:
+        merged, origin, seed = {}, {}, None
+        for d in group.split(","):
+            paths = [os.path.join(d, f) for f in ("config.json", "results.json")]
+            if not all(os.path.exists(q) for q in paths):
+                raise FileNotFoundError(f"{d} holds no finished run (config.json and results.json)")
+            cfg, res = (json.load(open(q)) for q in paths)
+            key = (cfg["env"], cfg.get("task", "standard"), cfg.get("obs", "state"), cfg["eval_episodes"])
+            if seed is not None and cfg["seed"] != seed:
+                raise ValueError(f"{group}: one argument is one seed, but {d} has seed {cfg['seed']}, not {seed}")
+            if env_of is not None and key != env_of[0]:
+                raise ValueError(f"{d} is {key} (env, task, obs, evaluation episodes), {env_of[1]} is {env_of[0]}")
+            seed, env_of = cfg["seed"], env_of or (key, d)
+            for name, r in res.items():
+                if name in merged and merged[name] == r:
+                    continue
+                if name in merged:
+                    base = origin[name]
+                    diff = [f"{k}={cfg.get(k)}" for k in sorted(cfg) if k not in SAME_RUN_KEYS and cfg.get(k) != base.get(k)]
+                    name = f"{name} [{', '.join(diff) or os.path.basename(os.path.normpath(d))}]"
+                merged[name], origin[name] = r, cfg
+        if per_seed and list(merged) != list(per_seed[0]):
+            raise ValueError(f"seed {seed} has the rows {list(merged)}, seed {seeds[0]} has {list(per_seed[0])}")
+        per_seed.append(merged)
+        seeds.append(seed)
+    (env, task, obs, n_eval), _ = env_of
+    os.makedirs(out_dir, exist_ok=True)
+    summarize_seeds(per_seed, ENVS[env](task, obs), out_dir, seeds, n_eval)
+    return per_seed
+
+
 def q2_row(label, cells):
     """One row of Table q2_disturbance: cells = [(recovered, fired)] per policy, then the Δ of the first two."""
     pct = lambda rec, fired: f"{100 * rec / fired:.0f}% ({rec}/{fired})" if fired else "-"

@@ -7,6 +7,7 @@
     python train.py --eval-only RUN/policy_flowdpg_online.pt   # evaluate a saved policy
     python train.py --env airpods                  # the same pipeline on the MuJoCo task (+ Table q2_disturbance)
     python train.py --summarize runs/airpods-all   # mean +- std of runs/airpods-all/s<seed>/ run separately
+    python train.py --summarize runs/bc-s0,runs/fd-s0 runs/bc-s1,runs/fd-s1   # one method per folder, per seed
     python train.py --disturbance-table RUN        # Table q2_disturbance for a finished airpods run
     torchrun --standalone --nproc_per_node 2 train.py --env toy   # data-parallel learner (distributed.py)
 
@@ -60,7 +61,7 @@ from distributed import WORLD
 from flowdpg import (FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
                      update_direction_cosine)
 from iql import CriticObjective, IQLConfig, ValueHead, update_targets
-from reports import summarize_dir, summarize_seeds, write_run_plots, write_table
+from reports import summarize_dir, summarize_runs, summarize_seeds, write_run_plots, write_table
 from rollouts import (RolloutWorker, disturbance_table, disturbance_table_of_run, eval_only, evaluate, make_policy,
                       rollout)
 from sarm import RewardConfig, SARMConfig, train_sarm
@@ -419,7 +420,10 @@ def main(argv=None):
     if a.disturbance_table:
         return disturbance_table_of_run(a.disturbance_table, a.disturbance_trials)
     if a.summarize:
-        return summarize_dir(a.summarize)
+        one = a.summarize[0]
+        if len(a.summarize) == 1 and "," not in one and not os.path.exists(os.path.join(one, "results.json")):
+            return summarize_dir(one)
+        return summarize_runs(a.summarize, cfg.run_dir or os.path.join("runs", "summary"))
     seeds = a.seeds
     if seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")

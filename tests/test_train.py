@@ -127,6 +127,39 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     assert os.path.getsize(os.path.join(run, "curves.png")) > 0
 
 
+def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_config(tmp_path):
+    """--summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named by the
+    config field that differs; an identical repeat (a re-evaluated offline phase) is kept once; seeds checked."""
+    stages = data.ENVS["toy"]("standard")["stage_names"]
+
+    def run(name, seed, rows, **cfg):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"env": "toy", "task": "standard", "obs": "state",
+                                                   "eval_episodes": 50, "seed": seed, "alpha": 0.25,
+                                                   "run_dir": str(d), **cfg}))
+        (d / "results.json").write_text(json.dumps({k: {**{f"stage/{n}": x for n in stages}, "success": x,
+                                                        "avg": x, "return": 0.0} for k, x in rows.items()}))
+        return str(d)
+    groups = [",".join([run(f"bc{sd}", sd, {"BC": bc}, method="bc"), run(f"fd{sd}", sd, {"FlowDPG (offline)": fd}),
+                        run(f"a0{sd}", sd, {"FlowDPG (offline)": a0}, alpha=0.0),
+                        run(f"on{sd}", sd, {"FlowDPG (offline)": fd, "FlowDPG (+online)": on}, n_on=7)])
+              for sd, bc, fd, a0, on in ((0, 0.2, 0.5, 0.3, 0.6), (1, 0.4, 0.4, 0.38, 0.5))]
+    out = str(tmp_path / "sum")
+    per_seed = train.main(["--summarize", *groups, "--run-dir", out])
+    assert [list(r) for r in per_seed] == [["BC", "FlowDPG (offline)", "FlowDPG (offline) [alpha=0.0]",
+                                            "FlowDPG (+online)"]] * 2
+    text = open(os.path.join(out, "summary.md")).read()
+    assert "| FlowDPG (offline) [alpha=0.0] | 30 / 38 | 34.0 ± 5.7 | +10 / -2 | +4.0 ± 8.5 |" in text
+    assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +40 / +10 | +25.0 ± 21.2 |" in text
+    with pytest.raises(ValueError, match="one argument is one seed"):
+        train.main(["--summarize", groups[0] + "," + groups[1].split(",")[0], "--run-dir", out])
+    with pytest.raises(ValueError, match="has the rows"):
+        train.main(["--summarize", groups[0], groups[1].rsplit(",", 1)[0], "--run-dir", out])
+    with pytest.raises(FileNotFoundError, match="no finished run"):
+        train.main(["--summarize", groups[0] + "," + str(tmp_path), "--run-dir", out])
+
+
 def test_seed_summary_prints_the_paired_difference(tmp_path):
     spec = data.ENVS["toy"]("standard")
     res = lambda bc, fd: {name: {**{f"stage/{n}": x for n in spec["stage_names"]}, "success": x, "avg": x,
