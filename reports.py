@@ -280,7 +280,10 @@ def summarize_runs(seed_groups, out_dir):
             paths = [os.path.join(d, f) for f in ("config.json", "results.json")]
             if not all(os.path.exists(q) for q in paths):
                 raise FileNotFoundError(f"{d} holds no finished run (config.json and results.json)")
-            cfg, res = (json.load(open(q)) for q in paths)
+            try:
+                cfg, res = (json.load(open(q)) for q in paths)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{d}: config.json or results.json is not valid JSON ({e})") from None
             key = (cfg["env"], cfg.get("task", "standard"), cfg.get("obs", "state"), cfg["eval_episodes"])
             if seed is not None and cfg["seed"] != seed:
                 raise ValueError(f"{group}: one argument is one seed, but {d} has seed {cfg['seed']}, not {seed}")

@@ -158,6 +158,9 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
         train.main(["--summarize", groups[0], groups[1].rsplit(",", 1)[0], "--run-dir", out])
     with pytest.raises(FileNotFoundError, match="no finished run"):
         train.main(["--summarize", groups[0] + "," + str(tmp_path), "--run-dir", out])
+    (tmp_path / "a01" / "results.json").write_text("{truncated")
+    with pytest.raises(ValueError, match="a01: config.json or results.json is not valid JSON"):
+        train.main(["--summarize", groups[0], groups[1], "--run-dir", out])
 
 
 def test_seed_summary_prints_the_paired_difference(tmp_path):
