@@ -257,11 +257,7 @@ def summarize_dir(base):
                   and os.path.exists(os.path.join(base, d, "results.json"))) if os.path.isdir(base) else []
     if not runs:
         raise FileNotFoundError(f"{base} has no finished runs s<seed>/results.json")
-    cfgs = [json.load(open(os.path.join(base, d, "config.json"))) for d in runs]
-    all_res = [json.load(open(os.path.join(base, d, "results.json"))) for d in runs]
-    spec = ENVS[cfgs[0]["env"]](cfgs[0].get("task", "standard"), cfgs[0].get("obs", "state"))
-    summarize_seeds(all_res, spec, base, [c["seed"] for c in cfgs], cfgs[0]["eval_episodes"])
-    return all_res
+    return summarize_runs([os.path.join(base, d) for d in runs], base)
 
 
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed")   # fields that do not name a variant

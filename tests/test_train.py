@@ -2,6 +2,7 @@
 import copy
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -152,6 +153,11 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
     text = open(os.path.join(out, "summary.md")).read()
     assert "| FlowDPG (offline) [alpha=0.0] | 30 / 38 | 34.0 ± 5.7 | +10 / -2 | +4.0 ± 8.5 |" in text
     assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +40 / +10 | +25.0 ± 21.2 |" in text
+    base = tmp_path / "seeds"                                   # --summarize DIR: DIR/s<seed>/, one run each
+    for sd in (0, 1):
+        shutil.copytree(tmp_path / f"on{sd}", base / f"s{sd}")
+    assert [list(r) for r in train.main(["--summarize", str(base)])] == [["FlowDPG (offline)", "FlowDPG (+online)"]] * 2
+    assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +10 / +10 | +10.0 ± 0.0 |" in open(base / "summary.md").read()
     with pytest.raises(ValueError, match="one argument is one seed"):
         train.main(["--summarize", groups[0] + "," + groups[1].split(",")[0], "--run-dir", out])
     with pytest.raises(ValueError, match="has the rows"):
