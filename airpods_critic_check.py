@@ -214,7 +214,7 @@ def main(argv=None):
     if a.steer is not None:                     # (e) alone: it is the slow part (an evaluation per C)
         steer_table(cfg, norm, ema, head, a.steer, a.steer_episodes, a.steer_dims)
         return 0
-    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
+    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, getattr(cfg, "demo_disturbed", 0))
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)

@@ -33,8 +33,8 @@ import zipfile
 
 import numpy as np
 
-from airpods_env import (ACTION_DIM, CONTROL_HZ, DPOS_SCALE, DYAW_SCALE, MAX_STEPS, OBS_DIM, OBS_LAYOUT,  # isort: skip
-                         PHYSICS_DT, STAGE_NAMES, SUBSTEPS, TASKS, AirPodsEnv, Task)  # first: sets MUJOCO_GL=egl
+from airpods_env import (ACTION_DIM, CONTROL_HZ, DISTURBANCES, DPOS_SCALE, DYAW_SCALE, MAX_STEPS, OBS_DIM,  # isort: skip
+                         OBS_LAYOUT, PHYSICS_DT, STAGE_NAMES, SUBSTEPS, TASKS, AirPodsEnv, Task)  # first: sets MUJOCO_GL=egl
 import mujoco  # noqa: E402
 from airpods_scripted import (DemoNoise, clearance_sweep, demo_table, disturbance_table, format_demo_table,
                               run_demo)
@@ -62,19 +62,25 @@ def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int, task: Task =
 
 
 def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoNoise | None = None,
-                     verbose: bool = True, task="standard") -> dict:
+                     verbose: bool = True, task="standard", disturbed: int = 0) -> dict:
     """Roll out `episodes` scripted demonstrations (seeds seed0 .. seed0+episodes-1) and write `out` (.npz)
-    plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success)."""
+    plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success).
+    disturbed > 0 appends that many more (seeds continuing), each under one disturbance family in turn
+    (DISTURBANCES), from which the demonstrator, which sees the state, recovers; the metadata's
+    "episode_disturbances" names each episode's family (None: undisturbed), so that replays reproduce it."""
     noise = DemoNoise() if noise is None else noise
-    if episodes <= 0:
-        raise ValueError(f"episodes must be positive, got {episodes}")
-    env = AirPodsEnv(task=task)
+    if episodes <= 0 or disturbed < 0:
+        raise ValueError(f"episodes must be positive and disturbed >= 0, got {episodes} and {disturbed}")
+    families = [None] * episodes + [DISTURBANCES[i % len(DISTURBANCES)] for i in range(disturbed)]
+    envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}
+    env = envs[None] if None in envs else next(iter(envs.values()))
     cols = {k: [] for k in _STEP_KEYS}
     eps = {k: [] for k in _EP_KEYS}
-    t0 = time.time()
-    for e in range(episodes):
+    n_fired, t0 = 0, time.time()
+    for e, fam in enumerate(families):
         seed = seed0 + e
-        r = run_demo(env, seed, noise)
+        r = run_demo(envs[fam], seed, noise)
+        n_fired += r["disturbance_fired"]
         n = len(r["actions"])
         cols["obs"].append(r["obs"])
         cols["actions"].append(r["actions"])
@@ -94,15 +100,16 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
         eps["episode_lengths"].append(n)
         eps["episode_success"].append(r["success"])
         eps["episode_max_stage"].append(r["max_stage"])
-        if verbose and ((e + 1) % 10 == 0 or e + 1 == episodes):
+        if verbose and ((e + 1) % 10 == 0 or e + 1 == len(families)):
             sr = np.mean(eps["episode_success"])
-            print(f"[generate] {e + 1}/{episodes} episodes, success so far {sr:.0%}, "
+            print(f"[generate] {e + 1}/{len(families)} episodes, success so far {sr:.0%}, "
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
     arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in eps.items()})
-    meta = dataset_metadata(noise, episodes, seed0, env.task)
+    meta = dataset_metadata(noise, len(families), seed0, env.task)
     meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
-                generation_seconds=round(time.time() - t0, 1))
+                generation_seconds=round(time.time() - t0, 1), n_disturbed=disturbed,
+                n_disturbance_fired=int(n_fired), episode_disturbances=families)
     arrays["meta_json"] = np.array(json.dumps(meta))
     d = os.path.dirname(os.path.abspath(out))
     os.makedirs(d, exist_ok=True)
@@ -169,6 +176,9 @@ def load_dataset(path: str) -> dict:
         raise ValueError(f"{path}: episode_starts are inconsistent with episode_lengths")
     if np.any(data["stages"] < 0) or np.any(data["stages"] > 8) or np.any(data["next_stages"] > 8):
         raise ValueError(f"{path}: stage labels outside 0..8")
+    fams = meta.get("episode_disturbances", [None] * E)          # files older than --demo-disturbed: none
+    if not isinstance(fams, list) or len(fams) != E or any(f is not None and f not in DISTURBANCES for f in fams):
+        raise ValueError(f"{path}: meta episode_disturbances must list {E} entries, each None or one of {DISTURBANCES}")
     data["meta"] = meta
     return data
 
@@ -181,8 +191,10 @@ def dataset_task(d: dict) -> Task:
 def replay_episode(data: dict, episode: int, env: AirPodsEnv | None = None, frame_cb=None) -> np.ndarray:
     """Re-simulate one stored episode from its seed and actions (the sim is deterministic); returns the
     re-simulated state observations (T, 48). Use env=AirPodsEnv(obs_mode="pixels") or frame_cb for pixels;
-    the default env has the dataset's task difficulty."""
-    env = env or AirPodsEnv(task=dataset_task(data))
+    the default env has the dataset's task difficulty and the episode's disturbance family."""
+    fam = data["meta"].get("episode_disturbances", [None] * len(data["episode_lengths"]))[episode]
+    env = env or AirPodsEnv(task=dataset_task(data), disturbance=fam)
+    env.disturbance = fam                          # a given env replays the episode's disturbance as well
     start = int(np.r_[0, np.cumsum(data["episode_lengths"])][episode])
     acts = data["actions"][start:start + int(data["episode_lengths"][episode])]
     obs, info = env.reset(seed=int(data["episode_seeds"][episode]))
@@ -343,6 +355,8 @@ def main(argv=None):
     g.add_argument("--seed0", type=int, default=0)
     g.add_argument("--noise", choices=["default", "off"], default="default")
     g.add_argument("--task", choices=list(TASKS), default="standard", help="difficulty (Task)")
+    g.add_argument("--disturbed", type=int, default=0,
+                   help="this many more episodes, each under one disturbance family in turn, recovered by the demonstrator")
     t = sub.add_parser("demo-table", help="per-stage success of the scripted demonstrator")
     t.add_argument("--seeds", type=int, default=50)
     t.add_argument("--seed0", type=int, default=1000)
@@ -364,8 +378,9 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.cmd == "generate":
         t0 = time.time()
-        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a), task=a.task)
-        print(f"wrote {a.out}: {meta['n_steps']} steps, {a.episodes} episodes, success {meta['success_rate']:.0%}, "
+        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a), task=a.task, disturbed=a.disturbed)
+        print(f"wrote {a.out}: {meta['n_steps']} steps, {meta['n_episodes']} episodes ({a.disturbed} disturbed, "
+              f"{meta['n_disturbance_fired']} fired), success {meta['success_rate']:.0%}, "
               f"{time.time() - t0:.1f}s")
     elif a.cmd == "demo-table":
         print(format_demo_table(demo_table(a.seeds, a.seed0, task=a.task)))

@@ -246,7 +246,7 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
             break
     out = {"success": bool(info["success"]), "max_stage": int(info["max_stage"]), "steps": int(info["t"]),
            "stage_reached": info["stage_reached"].copy(), "unstable": bool(info["unstable"]),
-           "terminated": bool(terminated), "attempts": stats}
+           "terminated": bool(terminated), "attempts": stats, "disturbance_fired": bool(info["disturbance_fired"])}
     if record:
         out.update(obs=np.asarray(O, np.float32).reshape(-1, PROPRIO_DIM if env.obs_mode == "pixels" else OBS_DIM),
                    actions=np.asarray(A, np.float32).reshape(-1, ACTION_DIM),

@@ -34,6 +34,8 @@ class Config:
     obs: str = "state"            # airpods observation: state (48-D) | relative (+ airpods_env.relative_features)
     obs_clip: float = 0.0         # clip the observation z-scores to [-obs_clip, obs_clip] (0: off; data.Normalizer)
     demo_noise: float = 1.0       # airpods: the scripted demonstrator's noise stds times this (DemoNoise.scaled)
+    demo_disturbed: int = 0       # airpods: this many more demonstrations, each under one disturbance family in
+                                  # turn (airpods_env.DISTURBANCES), which the demonstrator recovers from
     max_steps: int = 0            # airpods: time limit of evaluation, online and disturbance episodes (0: the
                                   # env's 60 s = 600 steps); shorter for quick checks and the tests
     # flow policy (dit.py)
@@ -188,11 +190,12 @@ def parse_args(argv=None):
                         "or one RUN[,RUN ...] per seed, each seed's run folders merged (one method per folder), "
                         "the table written to --run-dir (default runs/summary)")
     p.add_argument("--disturbance-table", metavar="RUN", default=None,
-                   help="Table q2_disturbance (all families, offline vs +online) for a finished airpods run folder")
+                   help="Table q2_disturbance (all families) for every policy a finished airpods run folder saved: "
+                        "BC, FlowDPG offline and +online")
     for name in ("n_off", "n_on", "n_sync", "n_warmup", "n_demos", "eval_episodes", "batch_size", "ode_steps",
                  "horizon", "execute", "log_every", "ckpt_every", "diag_every", "rollout_every", "rollout_episodes",
                  "sarm_steps", "disturbance_trials", "dit_dim", "dit_depth", "dit_heads",
-                 "critic_hidden", "critic_warmup_on", "rollout_workers", "max_steps"):
+                 "critic_hidden", "critic_warmup_on", "rollout_workers", "max_steps", "demo_disturbed"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     for name, (rule, _) in FLOAT_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None, help="finite" + (f", {rule}" if rule else ""))
@@ -227,7 +230,7 @@ def parse_args(argv=None):
     cfg = dataclasses.replace(cfg, **PRESETS[a.preset or a.env])
     overrides = {k: v for k, v in vars(a).items() if k in Config.__dataclass_fields__ and v is not None
                  and k not in ("env", "method", "seed", "device", "run_dir", "data_dir", "resume", "oracle_reward")}
-    may_be_zero = ("n_on", "n_warmup", "execute", "disturbance_trials", "critic_warmup_on", "max_steps")
+    may_be_zero = ("n_on", "n_warmup", "execute", "disturbance_trials", "critic_warmup_on", "max_steps", "demo_disturbed")
     for k, v in overrides.items():
         flag = "--" + k.replace("_", "-")
         if type(v) is int and v < (0 if k in may_be_zero else 1):
@@ -250,6 +253,8 @@ def parse_args(argv=None):
         p.error("--max-steps is for --env airpods (the toy's observation holds t / max_steps, so its limit is fixed)")
     if cfg.env == "toy" and cfg.demo_noise != 1.0:
         p.error("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
+    if cfg.env == "toy" and cfg.demo_disturbed:
+        p.error("--demo-disturbed is for --env airpods (the toy has no disturbances)")
     if cfg.execute > cfg.horizon:
         p.error(f"--execute {cfg.execute} is longer than the chunk (horizon {cfg.horizon})")
     if a.disturbance and not a.eval_only:

@@ -39,21 +39,27 @@ def stage_time_progress(stage, n_stages):
     return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
 
 
-def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, obs="state"):
+def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, obs="state", disturbed=0):
     """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
     seed) of the given task difficulty, by the scripted demonstrator with its noise stds times `noise`
     (airpods_scripted.DemoNoise.scaled), generated first if absent.  The file stores the observation before
     each action, so an episode's final observation is taken to be its last stored one (its stage label is the
     final stage).  obs "relative" appends airpods_env.relative_features to every stored state, as the env's
-    obs_mode "relative" does (the file itself always holds the 48-D states)."""
+    obs_mode "relative" does (the file itself always holds the 48-D states).  disturbed > 0 (`--demo-disturbed`):
+    that many more episodes (seeds n ..), each under one disturbance family in turn, which the demonstrator
+    recovers from (airpods_demos.generate_dataset), so that D_off shows recoveries."""
     name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
-        ("" if noise == 1.0 else f"_noise{noise:g}")
+        ("" if noise == 1.0 else f"_noise{noise:g}") + (f"_dist{disturbed}" if disturbed else "")
     path = os.path.join(data_dir, name + ".npz")
     want = airpods_demos.DemoNoise.scaled(noise)
     if not os.path.exists(path):
-        print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task, noise x{noise:g})")
-        airpods_demos.generate_dataset(path, episodes=n, seed0=0, noise=want, task=task)
+        print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task, noise x{noise:g}"
+              + (f", and {disturbed} more under a disturbance each)" if disturbed else ")"))
+        airpods_demos.generate_dataset(path, episodes=n, seed0=0, noise=want, task=task, disturbed=disturbed)
     d = airpods_demos.load_dataset(path)
+    if d["meta"].get("n_disturbed", 0) != disturbed or len(d["episode_lengths"]) != n + disturbed:
+        raise ValueError(f"{path} holds {len(d['episode_lengths'])} episodes, {d['meta'].get('n_disturbed', 0)} of "
+                         f"them disturbed, not {n} + {disturbed}; delete it or pass another --data-dir")
     made_for = d["meta"].get("task", dataclasses.asdict(airpods_env.TASKS["standard"]))
     if made_for != dataclasses.asdict(airpods_env.get_task(task)):
         raise ValueError(f"{path} was generated for another task difficulty ({made_for}); delete it or pass "
@@ -81,7 +87,8 @@ def airpods_spec(task, obs="state", max_steps=0):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
     limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)
     return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task, max_steps=limit),
-                demos=lambda n, seed, data_dir, noise=1.0: airpods_demo_episodes(n, seed, data_dir, task, noise, obs),
+                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: airpods_demo_episodes(n, seed, data_dir, task,
+                                                                                             noise, obs, disturbed),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
                 make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task, max_steps=limit),
@@ -95,13 +102,14 @@ def toy_spec(task, obs="state", max_steps=0):
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
     if obs != "state":
         raise ValueError(f"the toy has one observation; --obs {obs} is for --env airpods")
-    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir, noise=1.0: toy_demos(n, seed, noise),
+    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: toy_demos(n, seed, noise, disturbed),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)
 
 
-def toy_demos(n, seed, noise=1.0):
-    if noise != 1.0:
-        raise ValueError("--demo-noise is for --env airpods (the toy's demonstrator has one noise level)")
+def toy_demos(n, seed, noise=1.0, disturbed=0):
+    if noise != 1.0 or disturbed:
+        raise ValueError("--demo-noise and --demo-disturbed are for --env airpods (the toy's demonstrator has one "
+                         "noise level and no disturbances)")
     return toy_env.generate_demos(n, seed)
 
 

@@ -71,7 +71,7 @@ def main(argv=None):
     spec = env_spec(cfg)
     rng = np.random.default_rng(a.seed)
     pick = lambda idx: idx if len(idx) <= a.n else rng.choice(idx, a.n, replace=False)
-    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
+    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, getattr(cfg, "demo_disturbed", 0))
     off = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
     z_demo = np.abs(norm.z(off["obs"])).max()
     rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), a.seed), "-")]

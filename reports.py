@@ -236,7 +236,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
         dist = [json.load(open(p)) for p in dist_paths]
         names = list(next(iter(dist[0].values())))
         drows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam],
-                        [tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names])
+                        {k: tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names})
                  for fam in dist[0]]
         text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), recovered/fired pooled over seeds "
                  f"{seeds}\n\n{markdown_table(['Disturbance', *names, 'Δ'], drows)}")
@@ -305,18 +305,19 @@ def summarize_runs(seed_groups, out_dir):
 
 
 def q2_row(label, cells):
-    """One row of Table q2_disturbance: cells = [(recovered, fired)] per policy, then the Δ of the first two."""
+    """One row of Table q2_disturbance: cells = {policy: (recovered, fired)}, then Δ = +Online − Offline
+    ("-" where either is missing or never fired)."""
     pct = lambda rec, fired: f"{100 * rec / fired:.0f}% ({rec}/{fired})" if fired else "-"
-    (ra, fa), (rb, fb) = cells[:2]
+    (ra, fa), (rb, fb) = cells.get("Offline", (0, 0)), cells.get("+Online", (0, 0))
     delta = f"{100 * (rb / fb - ra / fa):+.0f}%" if fa and fb else "-"
-    return [label, *(pct(*c) for c in cells), delta]
+    return [label, *(pct(*c) for c in cells.values()), delta]
 
 
 def write_disturbance_table(out, seed, n, run):
     """Table q2_disturbance from out = {family: {policy: eval results}} (rollouts.disturbance_table):
     printed, and saved as disturbance.{md,csv,json} in run."""
     names = list(next(iter(out.values())))
-    rows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam], [(res[k]["n_recovered"], res[k]["n_fired"]) for k in names])
+    rows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam], {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
             + [" / ".join(f"{res[k].get('n_stage_recovered', '-')}/{res[k]['n_fired']}" for k in names)]
             + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)] for fam, res in out.items()]
     head = ["Disturbance", *names, "Δ", f"stage re-reached ({' / '.join(names)})",

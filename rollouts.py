@@ -153,20 +153,20 @@ def disturbance_table(spec, actors, norm, cfg, n, run):
     return out
 
 
-def disturbance_table_of_run(run, n, method="flowdpg"):
-    """--disturbance-table RUN: Table q2_disturbance for a finished run's offline and +online policies."""
-    paths = {k: os.path.join(run, f"policy_{method}_{p}.pt") for k, p in (("Offline", "offline"), ("+Online", "online"))}
-    missing = [p for p in paths.values() if not os.path.exists(p)]
-    if missing:
-        raise FileNotFoundError(f"{run} has no {', '.join(os.path.basename(p) for p in missing)} (needs a finished "
-                                f"offline and online phase)")
+def disturbance_table_of_run(run, n):
+    """--disturbance-table RUN: Table q2_disturbance for every policy a finished run saved, of BC (its own
+    column) and of FlowDPG offline and +online (the paper's two columns and their Δ), so that a run of one
+    method (--method bc, or FlowDPG with --n-on 0) gets its table too."""
+    names = {"BC": "policy_bc_offline.pt", "Offline": "policy_flowdpg_offline.pt", "+Online": "policy_flowdpg_online.pt"}
+    paths = {k: os.path.join(run, f) for k, f in names.items() if os.path.exists(os.path.join(run, f))}
+    if not paths:
+        raise FileNotFoundError(f"{run} holds none of {', '.join(names.values())} (needs a finished phase)")
     loaded = {k: load_policy(p) for k, p in paths.items()}
-    cfg, norm, _ = loaded["Offline"]
+    cfg, norm, _ = next(iter(loaded.values()))
     spec = env_spec(cfg)
     if "make_disturbed" not in spec:
         raise ValueError(f"--disturbance-table needs an env with disturbances (airpods), not {cfg.env}")
-    return disturbance_table(spec, {k: v[2] for k, v in loaded.items()}, norm, cfg,
-                             n or cfg.disturbance_trials, run)
+    return disturbance_table(spec, {k: v[2] for k, v in loaded.items()}, norm, cfg, n or cfg.disturbance_trials, run)
 
 
 # ============================================================================ asynchronous rollouts

@@ -346,7 +346,7 @@ def run_one(cfg):
     # 1. demonstrations D_off (rank 0 first: it generates the dataset file that the other ranks then read)
     if WORLD.rank:
         distributed.barrier()
-    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise)
+    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, cfg.demo_disturbed)
     if WORLD.rank == 0:
         distributed.barrier()
     print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "

@@ -108,6 +108,34 @@ def test_demo_noise_scales_the_demonstrator_and_is_checked_on_load(tmp_path):
         data.airpods_demo_episodes(1, 0, str(tmp_path), "easy")
 
 
+def test_disturbed_demonstrations_recover_replay_and_are_checked_on_load(tmp_path):
+    """--demo-disturbed: the extra episodes each run under one family in turn, the disturbance fires and the
+    demonstrator recovers (the stage goes back, then on to the end); a replay reproduces the disturbed episode
+    (without its family, it would not); a file of another count is refused."""
+    import data
+    eps = data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", disturbed=2)
+    path = str(tmp_path / "airpods_demos_easy_n1_dist2.npz")
+    d = D.load_dataset(path)
+    assert d["meta"]["episode_disturbances"] == [None, "regrasp", "reopen"] and len(eps) == 3
+    assert d["meta"]["n_disturbance_fired"] == 2 and d["episode_success"].all()
+    assert list(d["episode_seeds"]) == [0, 1, 2]
+    for e in (1, 2):                                              # stage undone by the disturbance, then redone
+        assert np.any(np.diff(eps[e]["stage"]) < 0) and eps[e]["stage"][-1] == 8
+    start, L = int(d["episode_lengths"][0]), int(d["episode_lengths"][2])
+    stored = d["obs"][start + int(d["episode_lengths"][1]):][:L]
+    np.testing.assert_allclose(D.replay_episode(d, 2), stored, atol=1e-5)
+    d_clean = dict(d, meta=dict(d["meta"], episode_disturbances=[None] * 3))
+    assert not np.allclose(D.replay_episode(d_clean, 2), stored, atol=1e-3)
+    os.rename(path, tmp_path / "airpods_demos_easy_n1_dist1.npz")
+    with pytest.raises(ValueError, match="2 of them disturbed, not 1 \\+ 1"):
+        data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", disturbed=1)
+    arrays = {k: v for k, v in np.load(tmp_path / "airpods_demos_easy_n1_dist1.npz").items()}
+    arrays["meta_json"] = np.array(str(arrays["meta_json"]).replace('"reopen"', '"tipover"'))
+    np.savez(tmp_path / "badfam.npz", **arrays)
+    with pytest.raises(ValueError, match="episode_disturbances"):
+        D.load_dataset(str(tmp_path / "badfam.npz"))
+
+
 def test_evaluate_policy_protocol():
     r = S.evaluate_policy(S.scripted_policy(S.DemoNoise.off()), n_seeds=2, seed0=11, disturbance="reopen")
     assert r["n"] == 2 and r["overall"] == 1.0 and r["disturbance_fired"] == 1.0

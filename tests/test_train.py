@@ -214,6 +214,8 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--r-fail", "inf"], "--r-fail must be finite; got inf"),
                                       (["--obs", "relative"], "--obs is for --env airpods"),
                                       (["--max-steps", "50"], "--max-steps is for --env airpods"),
+                                      (["--demo-disturbed", "4"], "--demo-disturbed is for --env airpods"),
+                                      (["--env", "airpods", "--demo-disturbed", "-1"], "--demo-disturbed must be >= 0, got -1"),
                                       (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
                                       (["--device", "cuda:7"], "CUDA is not available")])
 def test_bad_cli_input_gets_one_line_message(argv, msg, capsys):
@@ -327,6 +329,17 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     assert "Re-grasp (object replaced in tray)" in text and "| Offline | +Online | Δ |" in text
     again = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])   # later, from the saved run
     assert again["reopen"]["Offline"]["n_fired"] == dist["reopen"]["Offline"]["n_fired"]
+    assert list(again["reopen"]) == ["BC", "Offline", "+Online"]                  # every saved policy, BC too
+    os.remove(os.path.join(run, "policy_flowdpg_online.pt"))                      # a run of offline phases only
+    os.remove(os.path.join(run, "policy_flowdpg_offline.pt"))
+    bc_only = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])
+    assert list(bc_only["reopen"]) == ["BC"]
+    assert [bc_only["reopen"]["BC"][k] for k in ("n_fired", "n_recovered", "success", "avg", "return")] == \
+        [again["reopen"]["BC"][k] for k in ("n_fired", "n_recovered", "success", "avg", "return")]
+    assert "| BC | Δ |" in open(os.path.join(run, "disturbance.md")).read()
+    os.remove(os.path.join(run, "policy_bc_offline.pt"))
+    with pytest.raises(FileNotFoundError, match="holds none of policy_bc_offline.pt"):
+        train.main(["--disturbance-table", run])
 
 
 def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
