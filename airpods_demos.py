@@ -72,8 +72,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     if episodes <= 0 or disturbed < 0:
         raise ValueError(f"episodes must be positive and disturbed >= 0, got {episodes} and {disturbed}")
     families = [None] * episodes + [DISTURBANCES[i % len(DISTURBANCES)] for i in range(disturbed)]
-    envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}
-    env = envs[None] if None in envs else next(iter(envs.values()))
+    envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}   # None: the undisturbed env
     cols = {k: [] for k in _STEP_KEYS}
     eps = {k: [] for k in _EP_KEYS}
     n_fired, t0 = 0, time.time()
@@ -106,7 +105,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
     arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in eps.items()})
-    meta = dataset_metadata(noise, len(families), seed0, env.task)
+    meta = dataset_metadata(noise, len(families), seed0, envs[None].task)
     meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
                 generation_seconds=round(time.time() - t0, 1), n_disturbed=disturbed,
                 n_disturbance_fired=int(n_fired), episode_disturbances=families)
