@@ -10,9 +10,9 @@ The batches are synthetic, with the env's observation and action sizes (the time
 values).  In every repeat the methods run one after the other, so that machine noise hits them alike; the
 figures are medians over --repeats.  "training s / seed" multiplies each step by the preset's step counts,
 n_off + n_on (BC: n_off), and sums what tables.py trains for one seed: the main table's methods (BC and
-FlowDPG once each), then 3 + 3 more FlowDPG runs for the ablation and reward tables (their "full" rows are
-the main table's FlowDPG run again).  Training only: the online rollouts, SARM and the evaluations are not
-in it.
+FlowDPG once each), then the 4 + 4 FlowDPG runs of the ablation and reward tables (their variants cost a
+FlowDPG step each; the two "full" rows train the main table's FlowDPG run again, so sharing them would save
+two of the eight).  Training only: the online rollouts, SARM and the evaluations are not in it.
 """
 import argparse
 import statistics
@@ -73,7 +73,7 @@ def main(argv=None):
         for B in a.batches:
             cfg, t = step_times(a.env, T, B, a.repeats)
             steps = {m: cfg.n_off + (0 if m == "bc" else cfg.n_on) for m in MAIN}
-            per_seed = sum(t[m] * steps[m] for m in MAIN) + 6 * t["flowdpg"] * steps["flowdpg"]
+            per_seed = sum(t[m] * steps[m] for m in MAIN) + 8 * t["flowdpg"] * steps["flowdpg"]
             qam_share = t["qam"] * steps["qam"] / per_seed
             rows.append((T, B, t, per_seed, qam_share))
     print("| T | batch | " + " | ".join(train.NAMES[m] for m in MAIN) + " | training s / seed | QAM's share |")
