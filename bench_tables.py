@@ -20,11 +20,11 @@ import time
 
 import torch
 
-import baselines
 import train
 from data import env_spec
+from tables import MAIN, VARIANTS
 
-MAIN = ["bc", *baselines.METHODS, "flowdpg"]
+N_VARIANT_RUNS = sum(len(v) for v in VARIANTS.values())   # the ablation and reward tables' FlowDPG runs per seed
 
 
 def synthetic_batch(n, obs_dim, act_dim, horizon, gen):
@@ -73,7 +73,7 @@ def main(argv=None):
         for B in a.batches:
             cfg, t = step_times(a.env, T, B, a.repeats)
             steps = {m: cfg.n_off + (0 if m == "bc" else cfg.n_on) for m in MAIN}
-            per_seed = sum(t[m] * steps[m] for m in MAIN) + 8 * t["flowdpg"] * steps["flowdpg"]
+            per_seed = sum(t[m] * steps[m] for m in MAIN) + N_VARIANT_RUNS * t["flowdpg"] * steps["flowdpg"]
             qam_share = t["qam"] * steps["qam"] / per_seed
             rows.append((T, B, t, per_seed, qam_share))
     print("| T | batch | " + " | ".join(train.NAMES[m] for m in MAIN) + " | training s / seed | QAM's share |")
