@@ -128,6 +128,13 @@ PRESETS = {
                     # alpha 0.1, 28 % at 0.01 and 36 % at 0.01 with lambda_max 0.2 (AIRPODS_NOTES.md, "Issue 9")
                     ema_decay=0.999, x0_zero=True, alpha=0.01, lambda_max=0.2),
 }
+# The comparison tables' toy preset (tables.py uses it on the toy; issue 11): the toy's, with T = 4 and batch
+# 64 (bench_tables.py: 39 % of the toy preset's training time per seed), about half the steps (800 offline, 400
+# online; the warm-up and N_sync scaled alike) and a rollout batch every 25 steps, so that D_on holds about as
+# many episodes as under the toy preset (128 against 160).  Its cost, and its tables against the toy preset's:
+# README, "The paper's comparison on the toy".
+PRESETS["toy-table"] = dict(PRESETS["toy"], ode_steps=4, batch_size=64, n_off=800, n_on=400, n_warmup=200, n_sync=200,
+                            rollout_every=25)
 
 
 # float flags and their valid ranges, checked before any work (the paper's Table hyperparams names them)

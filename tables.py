@@ -1,20 +1,25 @@
 """The paper's comparison tables from one command (Sec. 4): every method trained on the same data, seeds run
-one after the other, mean +- sample std in the layout of each table.
+one after the other (or --jobs at a time), mean +- sample std in the layout of each table.
 
+    python tables.py --table all --env toy --seeds 0 1 2 --jobs 2   # all three tables, two runs at a time
     python tables.py --table main --env toy --seeds 0 1 2        # Table main_airpods: BC, the 7 baselines, FlowDPG
     python tables.py --table ablation --env toy --seeds 0 1 2    # FlowDPG: full, w/o L_cons, w/o adaptive shift, both
     python tables.py --table reward --env toy --seeds 0 1 2      # Eq. (chunkreward): full, w/o progress, stage, terminal
     python tables.py --table main --env airpods --seeds 0 ...    # any train.py flag passes through (--n-off, --resume)
-    python tables.py --table main --env toy --seeds 0 1 2 --jobs 2   # two seeds at a time, one process per core
 
-Each (seed, variant) is one train.py run in <run-dir>/<variant>/s<seed>/ (default run-dir
-runs/<env>-table-<table>), resumable with --resume like any run; the table is written as
-<run-dir>/table_<table>.{md,csv,json}.  With --jobs N the seeds run in N processes at a time, each printing
-into <run-dir>/s<seed>.log; a process that loses its parent (tables.py killed) exits too.
+On the toy the tables use the "toy-table" preset (config.PRESETS: the toy's with T = 4, batch 64 and fewer
+steps, so that the three tables over three seeds fit issue 11's ~45 minutes on two cores; README) unless
+--preset says otherwise.  Each (seed, run) is one train.py run in <run-dir>/<run>/s<seed>/ (default run-dir
+runs/<env>-table-<table>), resumable with --resume like any run; the tables are written as
+<run-dir>/table_<table>.{md,csv,json}.  With --jobs N, N runs go at a time, each in its own process printing
+into <run-dir>/<run>/s<seed>.log; a process that loses its parent (tables.py killed) exits too.
 
 Rows.  main: "BC (base)" is the BC policy every frozen-base baseline adapts; each baseline is trained offline
 then online (the same split as FlowDPG) and its row is its final policy; FlowDPG has its offline and +online
 rows, as in the paper.  ablation and reward: the FlowDPG (+online) policy of each variant (offline if --n-on 0).
+With --table all, the ablation's "FlowDPG (full)" and the reward table's "full reward" rows are the main
+table's FlowDPG run: the same flags and seed make the same run (tests/test_train.py checks it on the toy),
+so it is trained once, not three times.
 """
 import argparse
 import dataclasses
@@ -24,6 +29,7 @@ import queue
 import re
 import sys
 import threading
+import time
 
 import baselines
 import distributed
@@ -39,6 +45,8 @@ VARIANTS = {   # table -> {row: train.py flags of that variant}
     "reward": {"full reward": [], "w/o progress": ["--no-progress"], "w/o stage": ["--no-stage"],
                "w/o terminal": ["--no-terminal"]},
 }
+TABLES = ("main", *VARIANTS)
+TITLES = {"main": "Table main_airpods", "ablation": "Ablation (Sec. q3)", "reward": "Reward ablation (Sec. q4)"}
 FAMILY_TITLES = {"value-conditioning": "Value-conditioning", "auxiliary-module": "Auxiliary-module adaptation",
                  "critic-gradient": "Critic-gradient"}
 
@@ -55,90 +63,130 @@ def main_table_rows(res):
     return rows
 
 
-def seed_rows(table, rest, seed, base, log=None):
-    """Every variant of one table for one seed, each a train.py run -> {row: eval results}.  log: print
-    into that file instead of stdout (a --jobs worker process)."""
+def slug(name):
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_")
+
+
+def table_runs(tables):
+    """The train.py runs of one seed that the tables need, and where each table's rows come from.
+    Returns runs {folder: (train.py flags, methods)} (the main table's "methods" first, the largest) and
+    sources {ablation or reward: {row: folder}} (main's rows are its folder's, main_table_rows).  A "full" variant
+    (no flags) is read from the main table's FlowDPG run when the main table is among the tables."""
+    runs, sources = {}, {}
+    if "main" in tables:
+        runs["methods"] = ([], ",".join(MAIN))
+    for t in tables:
+        if t == "main":
+            continue
+        sources[t] = {}
+        for vname, flags in VARIANTS[t].items():
+            folder = "methods" if not flags and "main" in tables else slug(vname)
+            runs.setdefault(folder, (flags, "flowdpg"))
+            sources[t][vname] = folder
+    return runs, sources
+
+
+def run_cfg(rest, flags, methods, seed, base, folder):
+    cfg, _ = train.parse_args(rest + flags)
+    return dataclasses.replace(cfg, seed=seed, run_dir=os.path.join(base, folder, f"s{seed}"), method=methods)
+
+
+def one_run(rest, flags, methods, seed, base, folder, log=None):
+    """One train.py run of the tables -> its {row: eval results}.  log: print into that file instead of
+    stdout (a --jobs worker process)."""
     if log:
         sys.stdout = open(log, "a", buffering=1)
         threading.Thread(target=exit_with_parent, args=(os.getppid(),), daemon=True).start()
-    variants = {"all methods": []} if table == "main" else VARIANTS[table]
-    rows = {}
-    for vname, flags in variants.items():
-        vdir = "methods" if table == "main" else re.sub(r"[^A-Za-z0-9]+", "_", vname).strip("_")
-        vcfg, _ = train.parse_args(rest + flags)
-        vcfg = dataclasses.replace(vcfg, seed=seed, run_dir=os.path.join(base, vdir, f"s{seed}"),
-                                   method=",".join(MAIN) if table == "main" else "flowdpg")
-        print(f"\n[table {table}] seed {seed}: {vname} -> {vcfg.run_dir}")
-        res = train.run_one(vcfg)
-        if distributed.WORLD.rank:                     # under torchrun rank 0 alone evaluates and reports
-            continue
-        rows.update(main_table_rows(res) if table == "main" else {vname: final_row(res, "FlowDPG")})
-    return rows
+    cfg = run_cfg(rest, flags, methods, seed, base, folder)
+    print(f"\n[tables] seed {seed}: {folder} ({methods}{', ' + ' '.join(flags) if flags else ''}) -> {cfg.run_dir}")
+    return train.run_one(cfg)
 
 
-def _seed_job(out, table, rest, seed, base, log):
+def _run_job(out, key, args, log):
     try:
-        out.put((seed, seed_rows(table, rest, seed, base, log), None))
+        out.put((key, one_run(*args, log=log), None))
     except BaseException as e:                      # the parent reports it, with the log to read
-        out.put((seed, None, f"{type(e).__name__}: {e}"))
+        out.put((key, None, f"{type(e).__name__}: {e}"))
 
 
-def parallel_seeds(table, rest, seeds, base, jobs):
-    """seed_rows for every seed, `jobs` processes at a time (not daemonic: a run may start rollout workers)."""
-    os.makedirs(base, exist_ok=True)
-    logs = {seed: os.path.join(base, f"s{seed}.log") for seed in seeds}
-    print(f"[table {table}] seeds {seeds}, {jobs} at a time; progress in {', '.join(logs.values())}")
+def parallel_runs(work, rest, base, jobs):
+    """one_run for every (seed, folder, flags, methods) of work, `jobs` processes at a time, in work's order
+    (not daemonic: a run may start rollout workers) -> {(seed, folder): results}."""
+    logs = {(s, f): os.path.join(base, f, f"s{s}.log") for s, f, _, _ in work}
+    print(f"[tables] {len(work)} runs, {jobs} at a time; each prints into <run-dir>/<run>/s<seed>.log")
     ctx = multiprocessing.get_context("spawn")
-    out, pending, running, rows = ctx.Queue(), list(seeds), {}, {}
+    out, pending, running, results = ctx.Queue(), list(work), {}, {}
     try:
         while pending or running:
             while pending and len(running) < jobs:
-                seed = pending.pop(0)
-                running[seed] = ctx.Process(target=_seed_job, args=(out, table, rest, seed, base, logs[seed]))
-                running[seed].start()
+                seed, folder, flags, methods = pending.pop(0)
+                os.makedirs(os.path.join(base, folder), exist_ok=True)
+                key = (seed, folder)
+                running[key] = ctx.Process(target=_run_job, args=(out, key, (rest, flags, methods, seed, base, folder),
+                                                                   logs[key]))
+                running[key].start()
             try:
-                seed, r, err = out.get(timeout=5)
+                key, r, err = out.get(timeout=5)
             except queue.Empty:
-                dead = [sd for sd, pr in running.items() if not pr.is_alive()]
+                dead = [k for k, pr in running.items() if not pr.is_alive()]
                 if dead:
-                    raise ValueError(f"the process of seed {dead[0]} died without a result; see {logs[dead[0]]}")
+                    raise ValueError(f"the process of {dead[0][1]} seed {dead[0][0]} died without a result; "
+                                     f"see {logs[dead[0]]}")
                 continue
-            running.pop(seed).join()
+            running.pop(key).join()
             if err:
-                raise ValueError(f"seed {seed} failed ({err}); see {logs[seed]}")
-            rows[seed] = r
-            print(f"[table {table}] seed {seed} done")
+                raise ValueError(f"{key[1]} seed {key[0]} failed ({err}); see {logs[key]}")
+            results[key] = r
+            print(f"[tables] {key[1]} seed {key[0]} done ({len(results)}/{len(work)})")
     finally:
         for pr in running.values():
             pr.terminate()
-    return [rows[seed] for seed in seeds]
+    return results
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="Table main_airpods, the ablation and the reward ablation, over seeds",
                                 epilog="Other flags go to train.py (python train.py --help).")
-    p.add_argument("--table", choices=("main", *VARIANTS), required=True)
+    p.add_argument("--table", choices=(*TABLES, "all"), required=True)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--jobs", type=int, default=1, help="seeds run in this many processes at a time (one per core)")
+    p.add_argument("--jobs", type=int, default=1, help="runs in this many processes at a time (one per core)")
     a, rest = p.parse_known_args(argv)
     if "--seed" in rest or "--method" in rest or "--seeds" in rest:
         p.error("--table sets the methods and --seeds the seeds: drop --seed/--method")
     if a.jobs < 1:
         p.error(f"--jobs must be positive, got {a.jobs}")
-    cfg, _ = train.parse_args(rest)                        # every other flag checked before any work
+    cfg, args = train.parse_args(rest)                     # every other flag checked before any work
+    if cfg.env == "toy" and args.preset is None:
+        rest = ["--preset", "toy-table", *rest]
+        cfg, _ = train.parse_args(rest)
+    tables = TABLES if a.table == "all" else (a.table,)
     base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-table-{a.table}")
-    if a.jobs == 1 or len(a.seeds) == 1:
-        per_seed = [seed_rows(a.table, rest, seed, base) for seed in a.seeds]
+    runs, sources = table_runs(tables)
+    work = [(s, f, *runs[f]) for f in runs for s in a.seeds]        # the main table's runs first: the longest
+    for s, f, flags, methods in work:                               # a finished run is not overwritten
+        d = os.path.join(base, f, f"s{s}")
+        if os.path.exists(os.path.join(d, "metrics.jsonl")) and not cfg.resume:
+            p.error(f"run folder {d} already holds a run; pass --resume to continue it or --run-dir to start anew")
+    t0 = time.time()
+    if a.jobs == 1 or len(work) == 1:
+        results = {(s, f): one_run(rest, flags, methods, s, base, f) for s, f, flags, methods in work}
     else:
-        per_seed = parallel_seeds(a.table, rest, a.seeds, base, a.jobs)
-    if distributed.WORLD.rank:
+        results = parallel_runs(work, rest, base, a.jobs)
+    if distributed.WORLD.rank:                         # under torchrun rank 0 alone evaluates and reports
         return None
     groups = {train.NAMES[m]: FAMILY_TITLES[baselines.FAMILY[m]] for m in baselines.METHODS}
     groups.update({"FlowDPG (offline)": FAMILY_TITLES["critic-gradient"], "FlowDPG (+online)": FAMILY_TITLES["critic-gradient"]})
-    title = {"main": "Table main_airpods", "ablation": "Ablation (Sec. q3)", "reward": "Reward ablation (Sec. q4)"}[a.table]
-    return summarize_seeds(per_seed, env_spec(cfg), base, a.seeds, cfg.eval_episodes,
-                           stem=f"table_{a.table}", groups=groups if a.table == "main" else None,
-                           title=f"{title}, {cfg.env}")
+    texts = []
+    for t in tables:
+        if t == "main":
+            per_seed = [main_table_rows(results[(s, "methods")]) for s in a.seeds]
+        else:
+            per_seed = [{row: final_row(results[(s, f)], "FlowDPG") for row, f in sources[t].items()} for s in a.seeds]
+        texts.append(summarize_seeds(per_seed, env_spec(cfg), base, a.seeds, cfg.eval_episodes, stem=f"table_{t}",
+                                     groups=groups if t == "main" else None, title=f"{TITLES[t]}, {cfg.env}"))
+    print(f"\n[tables] {', '.join(tables)}: {len(work)} runs over seeds {a.seeds}, {a.jobs} at a time, "
+          f"{time.time() - t0:.0f} s; tables in {base}")
+    return "\n\n".join(texts)
 
 
 if __name__ == "__main__":

@@ -550,35 +550,53 @@ def test_resume_after_three_kills_is_exact(tmp_path):
                 assert torch.equal(a[part][k], b[part][k]), (name, part, k)
 
 
-def test_tables_main_and_ablation_run_every_method(tmp_path):
-    """tables.py trains BC, the seven baselines and FlowDPG on the same data (tiny sizes) and writes Table
-    main_airpods' layout with family headings; the ablation table has its four variants."""
+def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
+    """tables.py --table all trains BC, the seven baselines and FlowDPG on the same data (tiny sizes) and writes
+    Table main_airpods' layout with family headings, the ablation and the reward table; their "full" rows are
+    the main table's FlowDPG run, and a FlowDPG-only run of the same flags and seed (the ablation table run
+    alone) is that very run: same rows, same weights."""
     import tables
     tiny = TINY + ["--n-off", "12", "--n-on", "6"]
-    text = tables.main(["--table", "main", "--seeds", "0", "--run-dir", str(tmp_path / "main")] + tiny)
-    rows = [l.split("|")[1].strip() for l in text.splitlines() if l.startswith("| ")][1:]
-    assert rows == ["BC (base)", "*Value-conditioning*", "RA-BC", "AWR", "RECAP", "*Auxiliary-module adaptation*",
-                    "DSRL", "PLD", "RLT", "*Critic-gradient*", "QAM", "FlowDPG (offline)", "FlowDPG (+online)"]
-    saved = json.load(open(tmp_path / "main" / "table_main.json"))
-    assert saved["seeds"] == [0] and set(saved["results"][0]["DSRL"]) >= {"success", "avg", "stage/goal"}
-    run = tmp_path / "main" / "methods" / "s0"
+    text = tables.main(["--table", "all", "--seeds", "0", "--run-dir", str(tmp_path / "all")] + tiny)
+    first = lambda t: [l.split("|")[1].strip() for l in t.splitlines() if l.startswith("| ")]
+    rows = first(text)
+    assert rows[:14] == ["method", "BC (base)", "*Value-conditioning*", "RA-BC", "AWR", "RECAP",
+                         "*Auxiliary-module adaptation*", "DSRL", "PLD", "RLT", "*Critic-gradient*", "QAM",
+                         "FlowDPG (offline)", "FlowDPG (+online)"]
+    assert first(open(tmp_path / "all" / "table_ablation.md").read())[1:] == \
+        ["FlowDPG (full)", "w/o L_cons", "w/o adaptive shift", "w/o both"]
+    assert first(open(tmp_path / "all" / "table_reward.md").read())[1:] == \
+        ["full reward", "w/o progress", "w/o stage", "w/o terminal"]
+    main, abl, rew = (json.load(open(tmp_path / "all" / f"table_{t}.json"))["results"][0]
+                      for t in ("main", "ablation", "reward"))
+    assert abl["FlowDPG (full)"] == rew["full reward"] == main["FlowDPG (+online)"]
+    assert set(main["DSRL"]) >= {"success", "avg", "stage/goal"}
+    assert sorted(os.listdir(tmp_path / "all" / "methods")) == ["s0"]     # no separate "full" runs
+    assert not os.path.exists(tmp_path / "all" / "FlowDPG_full") and not os.path.exists(tmp_path / "all" / "full_reward")
+    run = tmp_path / "all" / "methods" / "s0"
+    assert json.load(open(run / "config.json"))["ode_steps"] == 4           # the toy-table preset
     bc = torch.load(run / "policy_bc_offline.pt", weights_only=True)["actor"]
     for m in ("dsrl", "pld", "rlt"):                       # frozen-base baselines: the base is BC's, unchanged
         pol = torch.load(run / f"policy_{m}_online.pt", weights_only=True)
         assert pol["method"] == m and all(torch.equal(bc[k], pol["actor"][k]) for k in bc)
     with pytest.raises(ValueError, match="is a dsrl policy"):
         train.main(["--eval-only", str(run / "policy_dsrl_online.pt")])
-    text = tables.main(["--table", "ablation", "--seeds", "0", "--run-dir", str(tmp_path / "abl")] + tiny)
-    assert [l.split("|")[1].strip() for l in text.splitlines() if l.startswith("| ")][1:] == \
-        ["FlowDPG (full)", "w/o L_cons", "w/o adaptive shift", "w/o both"]
-    cfgs = [json.load(open(tmp_path / "abl" / d / "s0" / "config.json")) for d in ("w_o_L_cons", "w_o_both")]
+    cfgs = [json.load(open(tmp_path / "all" / d / "s0" / "config.json")) for d in ("w_o_L_cons", "w_o_both", "w_o_stage")]
     assert (cfgs[0]["use_cons"], cfgs[0]["adaptive"], cfgs[1]["use_cons"], cfgs[1]["adaptive"]) == (False, True, False, False)
-    # --jobs 2: seeds 0 and 1 in two processes, each printing into its own log; seed 0 gives the same rows as
-    # the sequential run above (the toy's in-process rollouts make a seed's run deterministic)
-    tables.main(["--table", "ablation", "--seeds", "0", "1", "--jobs", "2", "--run-dir", str(tmp_path / "par")] + tiny)
-    seq, par = (json.load(open(tmp_path / d / "table_ablation.json"))["results"] for d in ("abl", "par"))
-    assert par[0] == seq[0] and set(par[1]) == set(seq[0]) and par[1] != par[0]
-    assert "[table ablation] seed 1: w/o both" in open(tmp_path / "par" / "s1.log").read()
+    assert (cfgs[2]["use_stage"], cfgs[2]["use_progress"], cfgs[0]["use_stage"]) == (False, True, True)
+    # the ablation table alone, seeds 0 and 1, two runs at a time in their own processes, each printing into
+    # its own log: seed 0 gives the rows above (the toy's in-process rollouts make a run deterministic), its
+    # "full" row from a FlowDPG-only run with the same weights as the main table's FlowDPG
+    par_dir = str(tmp_path / "par")
+    tables.main(["--table", "ablation", "--seeds", "0", "1", "--jobs", "2", "--run-dir", par_dir] + tiny)
+    par = json.load(open(tmp_path / "par" / "table_ablation.json"))["results"]
+    assert par[0] == abl and set(par[1]) == set(abl) and par[1] != par[0]
+    a, b = (torch.load(os.path.join(d, "policy_flowdpg_online.pt"), weights_only=True)["actor"]
+            for d in (run, tmp_path / "par" / "FlowDPG_full" / "s0"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert "[tables] seed 1: w_o_both" in open(tmp_path / "par" / "w_o_both" / "s1.log").read()
+    with pytest.raises(SystemExit):                        # a finished run is refused before any work starts
+        tables.main(["--table", "ablation", "--seeds", "0", "--run-dir", par_dir] + tiny)
 
 
 def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
