@@ -10,7 +10,8 @@ one after the other (or --jobs at a time), mean +- sample std in the layout of e
 On the toy the tables use the "toy-table" preset (config.PRESETS: the toy's with T = 4, batch 64 and fewer
 steps, so that the three tables over three seeds fit issue 11's ~45 minutes on two cores; README) unless
 --preset says otherwise.  Each (seed, run) is one train.py run in <run-dir>/<run>/s<seed>/ (default run-dir
-runs/<env>-table-<table>), resumable with --resume like any run; the tables are written as
+runs/<env>-table-<table>): the main table is one run per family (FAMILY_RUNS), each ablation or reward
+variant one FlowDPG run.  Every run is resumable with --resume like any run; the tables are written as
 <run-dir>/table_<table>.{md,csv,json}.  With --jobs N, N runs go at a time, each in its own process printing
 into <run-dir>/<run>/s<seed>.log; a process that loses its parent (tables.py killed) exits too.
 
@@ -45,6 +46,13 @@ VARIANTS = {   # table -> {row: train.py flags of that variant}
     "reward": {"full reward": [], "w/o progress": ["--no-progress"], "w/o stage": ["--no-stage"],
                "w/o terminal": ["--no-terminal"]},
 }
+FAMILY_RUNS = {   # the main table as one train.py run per family (the costliest first), so that --jobs runs them
+    # side by side.  BC goes with the auxiliary modules, whose frozen base it is; value-conditioning and QAM
+    # train their own flows from scratch.  A method draws the same data, SARM and batch stream in any run of
+    # its seed (tests/test_train.py checks FlowDPG's weights against a FlowDPG-only run).
+    "critic-gradient": ["qam", "flowdpg"], "auxiliary-module": ["bc", "dsrl", "pld", "rlt"],
+    "value-conditioning": ["rabc", "awr", "recap"]}
+assert sorted(sum(FAMILY_RUNS.values(), [])) == sorted(MAIN)
 TABLES = ("main", *VARIANTS)
 TITLES = {"main": "Table main_airpods", "ablation": "Ablation (Sec. q3)", "reward": "Reward ablation (Sec. q4)"}
 FAMILY_TITLES = {"value-conditioning": "Value-conditioning", "auxiliary-module": "Auxiliary-module adaptation",
@@ -56,7 +64,9 @@ def final_row(results, name):
     return results.get(f"{name} (+online)", results.get(f"{name} (offline)", results.get(name)))
 
 
-def main_table_rows(res):
+def main_table_rows(family_results):
+    """Table main_airpods' rows, in its order, from the family runs' {row: results} of one seed."""
+    res = {k: v for r in family_results for k, v in r.items()}
     rows = {"BC (base)": res["BC"]}
     rows.update({train.NAMES[m]: final_row(res, train.NAMES[m]) for m in baselines.METHODS})
     rows.update({k: res[k] for k in ("FlowDPG (offline)", "FlowDPG (+online)") if k in res})
@@ -69,18 +79,18 @@ def slug(name):
 
 def table_runs(tables):
     """The train.py runs of one seed that the tables need, and where each table's rows come from.
-    Returns runs {folder: (train.py flags, methods)} (the main table's "methods" first, the largest) and
-    sources {ablation or reward: {row: folder}} (main's rows are its folder's, main_table_rows).  A "full" variant
-    (no flags) is read from the main table's FlowDPG run when the main table is among the tables."""
+    Returns runs {folder: (train.py flags, methods)} (the main table's three family runs first, the largest)
+    and sources {ablation or reward: {row: folder}} (main's rows are its family runs', main_table_rows).  A
+    "full" variant (no flags) is read from the main table's FlowDPG run when the main table is among the tables."""
     runs, sources = {}, {}
     if "main" in tables:
-        runs["methods"] = ([], ",".join(MAIN))
+        runs.update({slug(fam): ([], ",".join(ms)) for fam, ms in FAMILY_RUNS.items()})
     for t in tables:
         if t == "main":
             continue
         sources[t] = {}
         for vname, flags in VARIANTS[t].items():
-            folder = "methods" if not flags and "main" in tables else slug(vname)
+            folder = slug("critic-gradient") if not flags and "main" in tables else slug(vname)
             runs.setdefault(folder, (flags, "flowdpg"))
             sources[t][vname] = folder
     return runs, sources
@@ -179,7 +189,7 @@ def main(argv=None):
     texts = []
     for t in tables:
         if t == "main":
-            per_seed = [main_table_rows(results[(s, "methods")]) for s in a.seeds]
+            per_seed = [main_table_rows([results[(s, slug(fam))] for fam in FAMILY_RUNS]) for s in a.seeds]
         else:
             per_seed = [{row: final_row(results[(s, f)], "FlowDPG") for row, f in sources[t].items()} for s in a.seeds]
         texts.append(summarize_seeds(per_seed, env_spec(cfg), base, a.seeds, cfg.eval_episodes, stem=f"table_{t}",

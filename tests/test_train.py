@@ -571,10 +571,12 @@ def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
                       for t in ("main", "ablation", "reward"))
     assert abl["FlowDPG (full)"] == rew["full reward"] == main["FlowDPG (+online)"]
     assert set(main["DSRL"]) >= {"success", "avg", "stage/goal"}
-    assert sorted(os.listdir(tmp_path / "all" / "methods")) == ["s0"]     # no separate "full" runs
-    assert not os.path.exists(tmp_path / "all" / "FlowDPG_full") and not os.path.exists(tmp_path / "all" / "full_reward")
-    run = tmp_path / "all" / "methods" / "s0"
-    assert json.load(open(run / "config.json"))["ode_steps"] == 4           # the toy-table preset
+    runs = {d: json.load(open(tmp_path / "all" / d / "s0" / "config.json")) for d in os.listdir(tmp_path / "all")
+            if os.path.isdir(tmp_path / "all" / d)}     # one run per family, one per variant; no "full" runs
+    assert {d: c["method"] for d, c in runs.items() if c["method"] != "flowdpg"} == \
+        {"critic_gradient": "qam,flowdpg", "auxiliary_module": "bc,dsrl,pld,rlt", "value_conditioning": "rabc,awr,recap"}
+    assert len(runs) == 9 and {c["ode_steps"] for c in runs.values()} == {4}     # the toy-table preset
+    run = tmp_path / "all" / "auxiliary_module" / "s0"
     bc = torch.load(run / "policy_bc_offline.pt", weights_only=True)["actor"]
     for m in ("dsrl", "pld", "rlt"):                       # frozen-base baselines: the base is BC's, unchanged
         pol = torch.load(run / f"policy_{m}_online.pt", weights_only=True)
@@ -592,7 +594,7 @@ def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
     par = json.load(open(tmp_path / "par" / "table_ablation.json"))["results"]
     assert par[0] == abl and set(par[1]) == set(abl) and par[1] != par[0]
     a, b = (torch.load(os.path.join(d, "policy_flowdpg_online.pt"), weights_only=True)["actor"]
-            for d in (run, tmp_path / "par" / "FlowDPG_full" / "s0"))
+            for d in (tmp_path / "all" / "critic_gradient" / "s0", tmp_path / "par" / "FlowDPG_full" / "s0"))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert "[tables] seed 1: w_o_both" in open(tmp_path / "par" / "w_o_both" / "s1.log").read()
     with pytest.raises(SystemExit):                        # a finished run is refused before any work starts
