@@ -10,9 +10,9 @@ The batches are synthetic, with the env's observation and action sizes (the time
 values).  In every repeat the methods run one after the other, so that machine noise hits them alike; the
 figures are medians over --repeats.  "training s / seed" multiplies each step by the preset's step counts,
 n_off + n_on (BC: n_off), and sums what tables.py trains for one seed: the main table's methods (BC and
-FlowDPG once each), then the 4 + 4 FlowDPG runs of the ablation and reward tables (their variants cost a
-FlowDPG step each; the two "full" rows train the main table's FlowDPG run again, so sharing them would save
-two of the eight).  Training only: the online rollouts, SARM and the evaluations are not in it.
+FlowDPG once each), then the 3 + 3 FlowDPG runs of the ablation and reward tables (their variants cost a
+FlowDPG step each; the two "full" rows are the main table's FlowDPG run, as `tables.py --table all` reads
+them).  Training only: the online rollouts, SARM and the evaluations are not in it.
 """
 import argparse
 import statistics
@@ -24,7 +24,7 @@ import train
 from data import env_spec
 from tables import MAIN, VARIANTS
 
-N_VARIANT_RUNS = sum(len(v) for v in VARIANTS.values())   # the ablation and reward tables' FlowDPG runs per seed
+N_VARIANT_RUNS = sum(bool(f) for v in VARIANTS.values() for f in v.values())   # FlowDPG runs per seed besides main's
 
 
 def synthetic_batch(n, obs_dim, act_dim, horizon, gen):
