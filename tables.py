@@ -156,7 +156,8 @@ def parallel_runs(work, rest, base, jobs):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="Table main_airpods, the ablation and the reward ablation, over seeds",
-                                epilog="Other flags go to train.py (python train.py --help).")
+                                epilog="Other flags go to train.py (python train.py --help). On the toy the preset is "
+                                       "toy-table (T 4, batch 64, 800 / 400 steps) unless --preset says otherwise.")
     p.add_argument("--table", choices=(*TABLES, "all"), required=True)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--jobs", type=int, default=1, help="runs in this many processes at a time (one per core)")
