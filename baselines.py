@@ -65,8 +65,8 @@ class BaselineConfig:
     recap_pos_frac: float = 0.3      # share labelled "good" when recap_eps_adv is None (pi*0.6: ~30% positive)
     recap_w: float = 1.0             # CFG weight w at sampling: 1 = "good"-conditioned, > 1 extrapolates
     # dsrl
-    dsrl_noise_scale: float = 2.0    # pi_w(s) = scale * tanh(MLP(s)), in std of x0 (DSRL's noise_scale, 1.0 there
-                                     # with a stochastic actor; 2.0 ours: at 1.0 the deterministic actor saturated tanh)
+    dsrl_noise_scale: float = 1.0    # pi_w(s) = scale * tanh(MLP(s)), in std of x0 (DSRL's action_magnitude, a
+                                     # per-task setting there); train.py sets it from --dsrl-noise-scale (config.py)
     dsrl_sample_std: float = 0.0     # deployment noise w = pi_w(s) + std * x0 (0: deterministic; > 0 explores)
     # pld
     pld_scale: float = 0.1           # residual bound xi: a = clip(a_base + xi tanh(delta), -1, 1); ours
@@ -290,7 +290,7 @@ def dsrl_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
     """DSRL, noise-aliased form (Wagenmaker et al. 2025, DSRL-NA): RL in the latent-noise space of the frozen flow.
     Q_w(s, w) regresses Q(s, clip(ODE(s, w))) (min of the IQL twins, no gradient through the ODE or the critic);
     the noise actor maximises Q_w(s, pi_w(s)); deployment runs the frozen ODE from x0 = pi_w(s).
-    Choices: a deterministic tanh-bounded noise actor (bound 2 std, ours) trained by DPG through Q_w (DSRL uses
+    Choices: a deterministic tanh-bounded noise actor (bound 1 std, ours) trained by DPG through Q_w (DSRL uses
     SAC with entropy tuning); Q_w is fitted on w ~ N(0, I) for half the batch (as DSRL-NA) and on pi_w(s) for the other half
     (ours, so Q_w is accurate where the actor queries it); one Q_w network, not an ensemble."""
     s, B = b["s"], b["s"].shape[0]

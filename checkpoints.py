@@ -78,10 +78,18 @@ def load_ckpt(path, ag):
     return st
 
 
+def refuse_to_overwrite(run, resume):
+    """A folder that holds a run (its metrics.jsonl) is only written into with resume: ValueError otherwise.
+    open_run_dir checks it, and tables.py for every run of a table before the first starts."""
+    if not resume and os.path.exists(os.path.join(run, "metrics.jsonl")):
+        raise ValueError(f"run folder {run} already holds a run; pass --resume to continue it or --run-dir to start anew")
+
+
 def open_run_dir(run, cfg, defaults, resume):
     """Make the run folder and write config.json.  Refuses to overwrite a run without resume; with resume, the
     config must equal the saved one (a field newer than the saved run counts as its default); resume on a
     folder with no run says so and starts one."""
+    refuse_to_overwrite(run, resume)
     os.makedirs(run, exist_ok=True)
     path = os.path.join(run, "config.json")
     if resume and os.path.exists(path):
@@ -90,8 +98,6 @@ def open_run_dir(run, cfg, defaults, resume):
                 if k not in ("resume", "run_dir", "data_dir", "device", "plots") and saved.get(k, defaults[k]) != v}
         if diff:
             raise ValueError(f"--resume with a config that differs from {path}: {diff}")
-    elif os.path.exists(os.path.join(run, "metrics.jsonl")) and not resume:
-        raise ValueError(f"run folder {run} already holds a run; pass --resume to continue it or --run-dir to start anew")
     elif resume:
         print(f"[resume] {run} holds no run yet: starting a new one there")
     json.dump(cfg, open(path, "w"), indent=2)
@@ -123,7 +129,18 @@ def save_policy(path, ag, norm, cfg, eval_results):
     torch.save({"actor": ag.policy.state_dict(), "head": ag.head.state_dict(), "method": ag.method,
                 "extra": extra_state_dict(ag.extra),
                 "normalizer": {k: torch.from_numpy(np.asarray(v)) for k, v in dataclasses.asdict(norm).items()},
-                "config": dataclasses.asdict(cfg), "eval": {k: float(v) for k, v in eval_results.items()}}, path)
+                "config": dataclasses.asdict(cfg), "eval": {k: float(v) for k, v in eval_results.items()}},
+               path + ".tmp")
+    os.replace(path + ".tmp", path)                   # atomic, as save_ckpt: --resume may read its evaluation
+
+
+def saved_evaluation(path):
+    """The evaluation a saved policy_<phase>.pt was written with ({metric: float}, evaluate's results): what
+    --resume reports for a phase that had finished, instead of evaluating it again."""
+    res = safe_load(path, "saved policy").get("eval")
+    if not isinstance(res, dict) or "success" not in res:
+        raise ValueError(f"{path} holds no evaluation; delete it to evaluate that phase again")
+    return res
 
 
 def load_policy(path):

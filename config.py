@@ -55,6 +55,11 @@ class Config:
     mu_cons: float = 1.0
     use_cons: bool = True
     adaptive: bool = True
+    # DSRL's noise actor (baselines.py): pi_w(s) = dsrl_noise_scale * tanh(MLP(s)), in std of x0.  The
+    # deterministic actor saturates tanh (dsrl_check.py), so it deploys from the box's corners; at 1 their norm
+    # is that of a draw x0 ~ N(0, I), at 2 (the bound before session 16) twice that, where the frozen flow
+    # fails (AIRPODS_NOTES, "DSRL's noise bound")
+    dsrl_noise_scale: float = 1.0
     # IQL (iql.py)
     tau: float = 0.7
     gamma: float = 0.99
@@ -152,6 +157,7 @@ FLOAT_FLAGS = {
     "demo_noise": ("demo_noise > 0", lambda x: x > 0),
     "obs_clip": ("obs_clip >= 0 (0: off)", lambda x: x >= 0),
     "critic_dropout": ("0 <= critic_dropout < 1", lambda x: 0 <= x < 1),
+    "dsrl_noise_scale": ("dsrl_noise_scale > 0", lambda x: x > 0),
 }
 
 

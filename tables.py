@@ -35,6 +35,7 @@ import time
 import baselines
 import distributed
 import train
+from checkpoints import refuse_to_overwrite
 from data import env_spec
 from reports import summarize_seeds
 from rollouts import exit_with_parent
@@ -96,18 +97,14 @@ def table_runs(tables):
     return runs, sources
 
 
-def run_cfg(rest, flags, methods, seed, base, folder):
-    cfg, _ = train.parse_args(rest + flags)
-    return dataclasses.replace(cfg, seed=seed, run_dir=os.path.join(base, folder, f"s{seed}"), method=methods)
-
-
 def one_run(rest, flags, methods, seed, base, folder, log=None):
     """One train.py run of the tables -> its {row: eval results}.  log: print into that file instead of
     stdout (a --jobs worker process)."""
     if log:
         sys.stdout = open(log, "a", buffering=1)
         threading.Thread(target=exit_with_parent, args=(os.getppid(),), daemon=True).start()
-    cfg = run_cfg(rest, flags, methods, seed, base, folder)
+    cfg, _ = train.parse_args(rest + flags)
+    cfg = dataclasses.replace(cfg, seed=seed, run_dir=os.path.join(base, folder, f"s{seed}"), method=methods)
     print(f"\n[tables] seed {seed}: {folder} ({methods}{', ' + ' '.join(flags) if flags else ''}) -> {cfg.run_dir}")
     return train.run_one(cfg)
 
@@ -174,10 +171,11 @@ def main(argv=None):
     base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-table-{a.table}")
     runs, sources = table_runs(tables)
     work = [(s, f, *runs[f]) for f in runs for s in a.seeds]        # the main table's runs first: the longest
-    for s, f, flags, methods in work:                               # a finished run is not overwritten
-        d = os.path.join(base, f, f"s{s}")
-        if os.path.exists(os.path.join(d, "metrics.jsonl")) and not cfg.resume:
-            p.error(f"run folder {d} already holds a run; pass --resume to continue it or --run-dir to start anew")
+    for s, f, _, _ in work:                                         # a finished run is not overwritten
+        try:
+            refuse_to_overwrite(os.path.join(base, f, f"s{s}"), cfg.resume)
+        except ValueError as e:
+            p.error(str(e))
     t0 = time.time()
     if a.jobs == 1 or len(work) == 1:
         results = {(s, f): one_run(rest, flags, methods, s, base, f) for s, f, flags, methods in work}

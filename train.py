@@ -53,7 +53,8 @@ import torch
 
 import baselines
 import distributed
-from checkpoints import Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, save_policy, set_rng_state
+from checkpoints import (Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, save_policy, saved_evaluation,
+                         set_rng_state)
 from config import NAMES, Config, method_list, parse_args
 from data import Normalizer, add_episodes, cat_buffers, chunk_episodes, env_spec, label_rewards, sample, to_tensors
 from dit import DiTConfig, VelocityField
@@ -101,7 +102,8 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
     opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay, fused=True)
     ema = copy.deepcopy(actor).requires_grad_(False) if cfg.ema_decay > 0 else None
-    bcfg = baselines.BaselineConfig(mu_cons=cfg.mu_cons if cfg.use_cons else 0.0)     # the same L_BC as BC's
+    bcfg = baselines.BaselineConfig(mu_cons=cfg.mu_cons if cfg.use_cons else 0.0,     # the same L_BC as BC's
+                                    dsrl_noise_scale=cfg.dsrl_noise_scale)
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
         if method in baselines.METHODS else {}
     return Agent(actor, head, opt_a, opt_c, method, ema, extra, bcfg, CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon))
@@ -213,7 +215,8 @@ def mixed_batch(off_buf, on_buf, n, ratio, gen):
 def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
     """Offline phase (online=False: batches from D_off) or online phase (D_off : D_on by mixed_batch, rollouts
     of the deployed policy every rollout_every steps, sync every N_sync).  deployed: a copy of the actor
-    (and, for a baseline, dep_extra a copy of its modules) that the rollouts run."""
+    (and, for a baseline, dep_extra a copy of its modules) that the rollouts run.  Returns (ag, done before):
+    done before is True when --resume found the phase finished in its checkpoint (nothing trained)."""
     online, dep_extra = deployed is not None, copy.deepcopy(ag.extra)
     path = os.path.join(run, f"ckpt_{phase}.pt")
     # mini-batch draws: one stream per phase kind, the same for every method, so that methods compare paired
@@ -236,7 +239,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
             baselines.load_extra_state(dep_extra, st["deployed_extra"])
         print(f"[{phase}] resumed at step {k0}/{n_steps}")
         if st.get("done"):
-            return ag, on_buf
+            return ag, True
     if cfg.resume:              # lines logged after the checkpoint (all of them where there was none) go again
         logger.truncate(phase, k0)
     seed0 = 5_000_000 + 10_000 * cfg.seed
@@ -313,7 +316,7 @@ def train_phase(ag, phase, cfg, n_steps, off_buf, run, logger, spec=None, norm=N
         for w in workers:
             w.stop()
         ag.actor_fwd = ag.critic_fwd = None
-    return ag, on_buf
+    return ag, False
 
 
 def sarm_rcfg(cfg):
@@ -377,27 +380,32 @@ def run_one(cfg):
         if online:
             ag = agents[method]                         # continue from the offline agent
             deployed = copy.deepcopy(ag.policy).eval()
-            ag, _ = train_phase(ag, phase, cfg, cfg.n_on, off_buf, run, logger, spec, norm, sarm, deployed)
+            ag, done_before = train_phase(ag, phase, cfg, cfg.n_on, off_buf, run, logger, spec, norm, sarm, deployed)
             row = f"{NAMES[method]} (+online)"
         else:
             torch.manual_seed(cfg.seed)                 # every method starts from the same initial weights
             ag = make_agent(cfg, obs_dim, act_dim, method, base=agents["bc"].policy if "bc" in agents else None)
             if WORLD.size > 1:
                 torch.manual_seed(cfg.seed * 1000 + WORLD.rank)  # the same initial weights, each rank its own noise
-            ag, _ = train_phase(ag, phase, cfg, cfg.n_off, off_buf, run, logger)
+            ag, done_before = train_phase(ag, phase, cfg, cfg.n_off, off_buf, run, logger)
             agents[method] = copy.deepcopy(ag)
             row = NAMES[method] if method == "bc" else f"{NAMES[method]} (offline)"
         if WORLD.rank:                                  # rank 0 alone evaluates and reports
             continue
-        # 5. evaluation
+        # 5. evaluation (--resume --no-plots: a phase that had finished reports the evaluation saved with its
+        # policy, the same numbers, instead of running the episodes again; the plots need the episodes)
         pol, pol_extra = copy.deepcopy(ag.policy).eval(), copy.deepcopy(ag.extra)
         sampler = chunk_sampler(ag, pol, pol_extra, cfg)
-        res, eps = evaluate(spec, make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed), sampler),
-                            cfg.eval_episodes, cfg.seed)
+        saved = os.path.join(run, f"policy_{phase}.pt")
+        if done_before and not cfg.plots and os.path.exists(saved):
+            res, eps, how = saved_evaluation(saved), None, f" (saved evaluation, {saved})"
+        else:
+            res, eps, how = *evaluate(spec, make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
+                                                        sampler), cfg.eval_episodes, cfg.seed), ""
+            save_policy(saved, ag, norm, cfg, res)
         policies[row] = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed + 1), sampler)
         results[row], rollouts[row], actors[row] = res, eps, pol
-        print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}")
-        save_policy(os.path.join(run, f"policy_{phase}.pt"), ag, norm, cfg, res)
+        print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}{how}")
 
     # 6. reports: the table, the plots, a GIF (airpods), Table q2_disturbance (airpods)
     if WORLD.rank:

@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 import torch
 
+import baselines
 import checkpoints
 import data
 import deploy_check
 import reports
 import rollouts
 import train
+from dit import sample_actions
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env", "toy", "--n-off", "20", "--n-on", "10", "--n-sync", "5", "--n-warmup", "5", "--n-demos", "12",
@@ -128,6 +130,32 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     assert os.path.getsize(os.path.join(run, "curves.png")) > 0
 
 
+def test_resume_reports_a_finished_phase_s_saved_evaluation(tmp_path, capsys):
+    """--resume --no-plots: a phase that had finished is not evaluated again (its row is the evaluation saved with
+    its policy, and the policy file is not rewritten); a phase trained again is evaluated again.  The table is
+    the uninterrupted run's."""
+    run = str(tmp_path / "run")
+    extra = ["--run-dir", run]                                        # BC, then FlowDPG offline and online
+    first = train.main(TINY + extra)
+    assert list(first) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
+    pol = {p: os.path.join(run, f"policy_{p}.pt") for p in ("bc_offline", "flowdpg_offline", "flowdpg_online")}
+    mtime = {p: os.stat(f).st_mtime_ns for p, f in pol.items()}
+    os.remove(os.path.join(run, "ckpt_flowdpg_online.pt"))           # as if killed before its first checkpoint
+    capsys.readouterr()
+    again = train.main(TINY + extra + ["--resume"])
+    out = capsys.readouterr().out
+    assert again == first
+    for row, p in (("BC", "bc_offline"), ("FlowDPG (offline)", "flowdpg_offline")):
+        assert f"[eval] {row}: success {first[row]['success']:.0%}, return {first[row]['return']:.2f} " \
+               f"(saved evaluation, {pol[p]})" in out
+        assert os.stat(pol[p]).st_mtime_ns == mtime[p]
+    assert out.count("saved evaluation") == 2                         # the retrained online phase: evaluated
+    assert os.stat(pol["flowdpg_online"]).st_mtime_ns != mtime["flowdpg_online"]
+    torch.save({"actor": {}}, pol["bc_offline"])                      # a policy file without its evaluation
+    with pytest.raises(ValueError, match="holds no evaluation; delete it"):
+        train.main(TINY + extra + ["--resume"])
+
+
 def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_config(tmp_path):
     """--summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named by the
     config field that differs; an identical repeat (a re-evaluated offline phase) is kept once; seeds checked."""
@@ -212,6 +240,7 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--gamma", "0"], "0 < gamma <= 1; got 0.0"),
                                       (["--rho", "0"], "0 < rho <= 1; got 0.0"),
                                       (["--r-fail", "inf"], "--r-fail must be finite; got inf"),
+                                      (["--dsrl-noise-scale", "0"], "dsrl_noise_scale > 0; got 0.0"),
                                       (["--obs", "relative"], "--obs is for --env airpods"),
                                       (["--max-steps", "50"], "--max-steps is for --env airpods"),
                                       (["--demo-disturbed", "4"], "--demo-disturbed is for --env airpods"),
@@ -249,6 +278,39 @@ def test_paper_hyperparameters_and_reward_ablations_have_flags():
     assert (r.use_progress, r.use_stage, r.use_terminal) == (False, True, False)
     ag = train.make_agent(cfg, 5, 2, "flowdpg")
     assert ag.opt_actor.param_groups[0]["weight_decay"] == 0.0 == ag.opt_critic.param_groups[0]["weight_decay"]
+
+
+def test_dsrl_noise_scale_flag_bounds_the_deployed_noise():
+    """--dsrl-noise-scale reaches DSRL's noise actor: pi_w(s) = scale tanh(MLP(s)) is at +-scale where tanh is
+    saturated, and the deployed chunk is the frozen flow's ODE from that noise."""
+    cfg, _ = train.parse_args(["--env", "toy", "--dsrl-noise-scale", "0.5"])
+    base = train.make_agent(cfg, 5, 2, "bc").actor
+    ag = train.make_agent(cfg, 5, 2, "dsrl", base=base)
+    assert ag.bcfg.dsrl_noise_scale == 0.5
+    torch.nn.init.constant_(ag.extra["noise_actor"][-1].bias, 50.0)        # saturate tanh: every coordinate +0.5
+    s = torch.randn(3, 5)
+    w = baselines.dsrl_noise(ag.actor, ag.extra, s, ag.bcfg)
+    assert w.shape == (3, cfg.horizon, 2) and torch.allclose(w, torch.full_like(w, 0.5))
+    chunk = baselines.sample_chunk("dsrl", ag.actor, ag.extra, s, torch.randn_like(w), cfg.ode_steps, ag.bcfg)
+    assert torch.allclose(chunk, sample_actions(base, s, cfg.ode_steps, x0=w), atol=1e-6)
+    assert train.parse_args(["--env", "toy"])[0].dsrl_noise_scale == baselines.BaselineConfig().dsrl_noise_scale == 1.0
+
+
+def test_dsrl_check_measures_the_noise_bound_and_evaluates_bc_as_the_run_did(tmp_path):
+    """dsrl_check.py on a tiny DSRL run: ||pi_w(s)|| within its bound scale sqrt(H A), and its "x0 ~ N(0, I)" row
+    is the run's own BC row (the toy deploys from x0 ~ N(0, I): same policy, noise draws and episodes)."""
+    import dsrl_check
+    run = str(tmp_path / "run")
+    res = train.main(TINY + ["--method", "dsrl", "--dsrl-noise-scale", "0.5", "--run-dir", run])
+    norms, rows = dsrl_check.main([run, "--episodes", "3", "--scales", "0.5", "3"])
+    cfg, _ = train.parse_args(TINY)
+    bound = 0.5 * (cfg.horizon * 2) ** 0.5
+    assert set(norms) == {"dsrl_offline", "dsrl_online"}
+    assert all(0 < med <= mx <= bound + 1e-4 and n >= 2 for med, mx, n in norms.values()), norms
+    assert list(rows) == ["x0 = 0", "x0 ~ N(0, I)", "x0 = 0.5 sign(N(0, I))", "x0 = 3 sign(N(0, I))"]
+    assert rows["x0 ~ N(0, I)"] == res["BC"]
+    with pytest.raises(SystemExit):                                    # no BC policy in the folder
+        dsrl_check.main([str(tmp_path)])
 
 
 class _Crafted:

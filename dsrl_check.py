@@ -1,0 +1,83 @@
+"""Why DSRL's row can collapse: where its noise actor puts the latent noise, and what the frozen BC flow does there.
+
+DSRL (baselines.dsrl_update) deploys the frozen BC flow from x0 = pi_w(s) = noise_scale * tanh(MLP(s)).  This
+check reads two things from a finished auxiliary-module run (tables.py) or any run that trained BC and DSRL:
+
+1. the noise actor's ||pi_w(s)|| over DSRL's training (metrics.jsonl, "actor/noise_norm"), against its bound
+   noise_scale * sqrt(H A) (every coordinate at +-noise_scale: tanh saturated) and against sqrt(H A), the
+   typical norm of a draw x0 ~ N(0, I) that the flow was trained from;
+2. the frozen BC policy (policy_bc_offline.pt) evaluated from x0 = 0 (AirPods' deployment), from x0 ~ N(0, I)
+   (the toy's), and from random corners of the actor's box, x0 = c * sign(N(0, I)) for each c of --scales: if
+   the corners at c = noise_scale fail where c = 1 does not, a saturated noise actor alone takes the success away.
+
+    python dsrl_check.py runs/airpods-table-main/auxiliary_module/s0 --episodes 50 --scales 1 2
+"""
+import argparse
+import json
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from checkpoints import load_policy
+from data import env_spec
+from dit import sample_actions
+from rollouts import evaluate, make_policy
+
+
+def noise_norms(run):
+    """{dsrl phase: (median, max) of actor/noise_norm over its logged steps} from run/metrics.jsonl."""
+    out = {}
+    for line in open(os.path.join(run, "metrics.jsonl")):
+        r = json.loads(line)
+        if r["phase"].startswith("dsrl_") and "actor/noise_norm" in r:
+            out.setdefault(r["phase"], []).append(r["actor/noise_norm"])
+    if not out:
+        raise ValueError(f"{run}/metrics.jsonl has no DSRL steps (actor/noise_norm): train dsrl in that run first")
+    return {p: (float(np.median(v)), float(np.max(v)), len(v)) for p, v in out.items()}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run", help="a run folder with policy_bc_offline.pt and DSRL's steps in metrics.jsonl")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 2.0], help="corner scales c of x0 = c sign(N(0, I))")
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's)")
+    a = p.parse_args(argv)
+    if a.episodes < 1 or any(not np.isfinite(c) or c <= 0 for c in a.scales):
+        p.error("--episodes must be positive and every --scales value a positive number")
+    pol_path = os.path.join(a.run, "policy_bc_offline.pt")
+    if not os.path.exists(pol_path):
+        p.error(f"{pol_path} not found: the run must have trained and evaluated BC")
+    norms = noise_norms(a.run)
+    cfg, norm, actor = load_policy(pol_path)
+    dim = cfg.horizon * len(norm.act_low)
+    saved = json.load(open(os.path.join(a.run, "config.json")))
+    scale = saved.get("dsrl_noise_scale", 2.0)     # runs saved before --dsrl-noise-scale had the bound 2
+    print(f"[dsrl] ||pi_w(s)|| (median / max over logged steps); bound noise_scale sqrt(H A) = {scale * dim ** 0.5:.2f}, "
+          f"E||N(0, I)|| ~ sqrt(H A) = {dim ** 0.5:.2f}")
+    for ph, (med, mx, n) in norms.items():
+        print(f"  {ph}: {med:.2f} / {mx:.2f} over {n} logged steps ({med / (scale * dim ** 0.5):.1%} of the bound)")
+
+    seed = cfg.seed if a.seed is None else a.seed
+    spec = env_spec(cfg)
+    rules = {"x0 = 0": lambda x0: torch.zeros_like(x0), "x0 ~ N(0, I)": lambda x0: x0}
+    rules.update({f"x0 = {c:g} sign(N(0, I))": (lambda c: lambda x0: c * torch.sign(x0))(c) for c in a.scales})
+    print(f"[dsrl] frozen BC ({pol_path}), {a.episodes} episodes each (seed {seed}):")
+    rows = {}
+    for name, rule in rules.items():
+        c = SimpleNamespace(**{**vars(cfg), "x0_zero": False})
+        sampler = lambda s, x0, rule=rule: sample_actions(actor, s, cfg.ode_steps, x0=rule(x0))
+        res, _ = evaluate(spec, make_policy(actor, norm, c, torch.Generator().manual_seed(seed), sampler),
+                          a.episodes, seed)
+        rows[name] = res
+        stages = " / ".join(f"{100 * res[f'stage/{s}']:.0f}" for s in spec["stage_names"])
+        own = "  (the run's deployment)" if name == ("x0 = 0" if cfg.x0_zero else "x0 ~ N(0, I)") else ""
+        print(f"  {name:24s} Overall {100 * res['success']:3.0f} %  Avg {100 * res['avg']:3.0f} %  stages {stages}{own}",
+              flush=True)
+    return norms, rows
+
+
+if __name__ == "__main__":
+    main()
