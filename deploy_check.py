@@ -5,7 +5,9 @@ executed length, or another starting noise scale, without retraining.
 
 Each setting is T:EXECUTE:SIGMA.  The chunk is still a pure ODE solve (dit.sample_actions, T Euler steps, no
 critic) started from x0 = SIGMA * z, z ~ N(0, I): SIGMA 0 is the airpods preset's rule (--x0-zero), SIGMA 1
-the training noise, values in between a lower sampling temperature.  EXECUTE is how many of the chunk's H
+the training noise, values in between a lower sampling temperature.  SIGMA with a trailing c (8:5:2c) starts
+from x0 = SIGMA * sign(z) instead, a random corner of the box [-SIGMA, SIGMA]^(H A): where a saturated DSRL
+noise actor deploys the flow from (dsrl_check.py).  EXECUTE is how many of the chunk's H
 actions run before re-planning (0 = all H).  The evaluation is rollouts.evaluate, the paper's protocol, on
 the episodes the run itself was evaluated on (seed = the run's training seed unless --seed is given), so
 setting T:EXECUTE:0 with the run's own T and execute reproduces its table (for x0-zero runs), and the
@@ -29,18 +31,20 @@ def parse_setting(text, horizon):
     """'T:EXECUTE:SIGMA' -> (T, execute, sigma), checked against the policy's chunk length."""
     try:
         T, ex, sigma = text.split(":")
-        T, ex, sigma = int(T), int(ex), float(sigma)
+        corners = sigma.endswith("c")
+        T, ex, sigma = int(T), int(ex), float(sigma[:-1] if corners else sigma)
     except ValueError:
-        raise SystemExit(f"deploy_check: setting {text!r} is not T:EXECUTE:SIGMA (e.g. 8:5:0)")
+        raise SystemExit(f"deploy_check: setting {text!r} is not T:EXECUTE:SIGMA or T:EXECUTE:SIGMAc (e.g. 8:5:0)")
     if T <= 0 or not 0 <= ex <= horizon or not 0 <= sigma < math.inf:
         raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, finite SIGMA >= 0")
-    return T, ex, sigma
+    return T, ex, sigma, corners
 
 
-def run_setting(path, n, seed, T, ex, sigma):
+def run_setting(path, n, seed, T, ex, sigma, corners=False):
+    """The saved policy evaluated from x0 = sigma z (corners: sigma sign(z)), z ~ N(0, I) -> evaluate's results."""
     cfg, norm, actor = load_policy(path)                # a fresh copy per setting: nothing carries over
     cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
-    sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * z)
+    sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * (torch.sign(z) if corners else z))
     seed = cfg.seed if seed is None else seed
     res, _ = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
                       n, seed)
@@ -52,7 +56,7 @@ def main(argv=None):
     p.add_argument("policy", help="a saved policy_<phase>.pt (flow methods)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's training seed)")
-    p.add_argument("--settings", nargs="+", default=["8:5:0"], metavar="T:EXECUTE:SIGMA")
+    p.add_argument("--settings", nargs="+", default=["8:5:0"], metavar="T:EXECUTE:SIGMA[c]")
     a = p.parse_args(argv)
     if a.episodes <= 0:
         p.error("--episodes must be positive")
@@ -66,11 +70,11 @@ def main(argv=None):
     print(f"{a.policy}: {cfg.env} ({cfg.task}), trained with T {cfg.ode_steps}, execute {cfg.execute} of H "
           f"{cfg.horizon}, x0_zero {cfg.x0_zero}; {a.episodes} episodes")
     print("  T  execute  sigma  Overall    Avg  per stage")
-    for T, ex, sigma in settings:
+    for T, ex, sigma, corners in settings:
         t0 = time.time()
-        res = run_setting(a.policy, a.episodes, a.seed, T, ex, sigma)
+        res = run_setting(a.policy, a.episodes, a.seed, T, ex, sigma, corners)
         stages = " / ".join(f"{100 * res[k]:.0f}" for k in res if k.startswith("stage/"))
-        print(f"{T:3d}  {ex:7d}  {sigma:5.2f}  {100 * res['success']:6.0f}%  {100 * res['avg']:4.0f}%  {stages}"
+        print(f"{T:3d}  {ex:7d}  {sigma:5.2f}{'c' if corners else ' '} {100 * res['success']:6.0f}%  {100 * res['avg']:4.0f}%  {stages}"
               f"  ({time.time() - t0:.0f} s)", flush=True)
 
 

@@ -6,24 +6,20 @@ check reads two things from a finished auxiliary-module run (tables.py) or any r
 1. the noise actor's ||pi_w(s)|| over DSRL's training (metrics.jsonl, "actor/noise_norm"), against its bound
    noise_scale * sqrt(H A) (every coordinate at +-noise_scale: tanh saturated) and against sqrt(H A), the
    typical norm of a draw x0 ~ N(0, I) that the flow was trained from;
-2. the frozen BC policy (policy_bc_offline.pt) evaluated from x0 = 0 (AirPods' deployment), from x0 ~ N(0, I)
-   (the toy's), and from random corners of the actor's box, x0 = c * sign(N(0, I)) for each c of --scales: if
-   the corners at c = noise_scale fail where c = 1 does not, a saturated noise actor alone takes the success away.
+2. the frozen BC policy (policy_bc_offline.pt) evaluated by deploy_check.run_setting (the run's T, execute and
+   evaluation episodes) from x0 = 0 (AirPods' deployment), from x0 ~ N(0, I) (the toy's), and from random
+   corners of the actor's box, x0 = c * sign(N(0, I)) for each c of --scales: if the corners at c = noise_scale
+   fail where c = 1 does not, a saturated noise actor alone takes the success away.
 
     python dsrl_check.py runs/airpods-table-main/auxiliary_module/s0 --episodes 50 --scales 1 2
 """
 import argparse
 import json
 import os
-from types import SimpleNamespace
-
 import numpy as np
-import torch
 
 from checkpoints import load_policy
-from data import env_spec
-from dit import sample_actions
-from rollouts import evaluate, make_policy
+from deploy_check import run_setting
 
 
 def noise_norms(run):
@@ -51,7 +47,7 @@ def main(argv=None):
     if not os.path.exists(pol_path):
         p.error(f"{pol_path} not found: the run must have trained and evaluated BC")
     norms = noise_norms(a.run)
-    cfg, norm, actor = load_policy(pol_path)
+    cfg, norm, _ = load_policy(pol_path)
     dim = cfg.horizon * len(norm.act_low)
     saved = json.load(open(os.path.join(a.run, "config.json")))
     scale = saved.get("dsrl_noise_scale", 2.0)     # runs saved before --dsrl-noise-scale had the bound 2
@@ -61,18 +57,13 @@ def main(argv=None):
         print(f"  {ph}: {med:.2f} / {mx:.2f} over {n} logged steps ({med / (scale * dim ** 0.5):.1%} of the bound)")
 
     seed = cfg.seed if a.seed is None else a.seed
-    spec = env_spec(cfg)
-    rules = {"x0 = 0": lambda x0: torch.zeros_like(x0), "x0 ~ N(0, I)": lambda x0: x0}
-    rules.update({f"x0 = {c:g} sign(N(0, I))": (lambda c: lambda x0: c * torch.sign(x0))(c) for c in a.scales})
-    print(f"[dsrl] frozen BC ({pol_path}), {a.episodes} episodes each (seed {seed}):")
+    rules = [("x0 = 0", 0.0, False), ("x0 ~ N(0, I)", 1.0, False),
+             *[(f"x0 = {c:g} sign(N(0, I))", c, True) for c in a.scales]]
+    print(f"[dsrl] frozen BC ({pol_path}), {a.episodes} episodes each (seed {seed}), deploy_check.run_setting:")
     rows = {}
-    for name, rule in rules.items():
-        c = SimpleNamespace(**{**vars(cfg), "x0_zero": False})
-        sampler = lambda s, x0, rule=rule: sample_actions(actor, s, cfg.ode_steps, x0=rule(x0))
-        res, _ = evaluate(spec, make_policy(actor, norm, c, torch.Generator().manual_seed(seed), sampler),
-                          a.episodes, seed)
-        rows[name] = res
-        stages = " / ".join(f"{100 * res[f'stage/{s}']:.0f}" for s in spec["stage_names"])
+    for name, sigma, corners in rules:
+        res = rows[name] = run_setting(pol_path, a.episodes, seed, cfg.ode_steps, cfg.execute, sigma, corners)
+        stages = " / ".join(f"{100 * res[k]:.0f}" for k in res if k.startswith("stage/"))
         own = "  (the run's deployment)" if name == ("x0 = 0" if cfg.x0_zero else "x0 ~ N(0, I)") else ""
         print(f"  {name:24s} Overall {100 * res['success']:3.0f} %  Avg {100 * res['avg']:3.0f} %  stages {stages}{own}",
               flush=True)

@@ -67,7 +67,9 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     same = deploy_check.run_setting(os.path.join(run, "policy_flowdpg_online.pt"), 3, 0, cfg["ode_steps"],
                                     cfg["execute"], 1.0)
     assert same == pytest.approx(results["FlowDPG (+online)"])
-    for bad_setting in ("8-5", "0:0:0", f"8:{cfg['horizon'] + 1}:0", "8:0:-1", "8:0:inf", "8:0:nan"):
+    assert deploy_check.parse_setting("8:5:2c", cfg["horizon"]) == (8, 5, 2.0, True)     # x0 = 2 sign(z)
+    assert deploy_check.parse_setting("8:5:0.5", cfg["horizon"]) == (8, 5, 0.5, False)
+    for bad_setting in ("8-5", "0:0:0", f"8:{cfg['horizon'] + 1}:0", "8:0:-1", "8:0:inf", "8:0:nan", "8:0:c", "8:0:1cc"):
         with pytest.raises(SystemExit, match="deploy_check: setting"):
             deploy_check.parse_setting(bad_setting, cfg["horizon"])
     bad = os.path.join(run, "corrupt.pt")
