@@ -28,7 +28,7 @@ from rollouts import evaluate, make_policy
 
 
 def parse_setting(text, horizon):
-    """'T:EXECUTE:SIGMA' -> (T, execute, sigma), checked against the policy's chunk length."""
+    """'T:EXECUTE:SIGMA[c]' -> (T, execute, sigma, corners), checked against the policy's chunk length."""
     try:
         T, ex, sigma = text.split(":")
         corners = sigma.endswith("c")
