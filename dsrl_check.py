@@ -16,6 +16,7 @@ check reads two things from a finished auxiliary-module run (tables.py) or any r
 import argparse
 import json
 import os
+
 import numpy as np
 
 from checkpoints import load_policy
@@ -23,7 +24,7 @@ from deploy_check import run_setting
 
 
 def noise_norms(run):
-    """{dsrl phase: (median, max) of actor/noise_norm over its logged steps} from run/metrics.jsonl."""
+    """{dsrl phase: (median, max, count) of actor/noise_norm over its logged steps} from run/metrics.jsonl."""
     out = {}
     for line in open(os.path.join(run, "metrics.jsonl")):
         r = json.loads(line)
@@ -46,8 +47,11 @@ def main(argv=None):
     pol_path = os.path.join(a.run, "policy_bc_offline.pt")
     if not os.path.exists(pol_path):
         p.error(f"{pol_path} not found: the run must have trained and evaluated BC")
-    norms = noise_norms(a.run)
-    cfg, norm, _ = load_policy(pol_path)
+    try:                                            # no DSRL steps, or a corrupt policy: one line, before any work
+        norms = noise_norms(a.run)
+        cfg, norm, _ = load_policy(pol_path)
+    except ValueError as e:
+        p.error(str(e))
     dim = cfg.horizon * len(norm.act_low)
     saved = json.load(open(os.path.join(a.run, "config.json")))
     scale = saved.get("dsrl_noise_scale", 2.0)     # runs saved before --dsrl-noise-scale had the bound 2

@@ -313,6 +313,9 @@ def test_dsrl_check_measures_the_noise_bound_and_evaluates_bc_as_the_run_did(tmp
     assert rows["x0 ~ N(0, I)"] == res["BC"]
     with pytest.raises(SystemExit):                                    # no BC policy in the folder
         dsrl_check.main([str(tmp_path)])
+    open(os.path.join(run, "metrics.jsonl"), "w").write("")           # no DSRL steps: refused in one line
+    with pytest.raises(SystemExit):
+        dsrl_check.main([run])
 
 
 class _Crafted:
