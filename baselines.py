@@ -69,11 +69,11 @@ class BaselineConfig:
                                      # per-task setting there); train.py sets it from --dsrl-noise-scale (config.py)
     dsrl_sample_std: float = 0.0     # deployment noise w = pi_w(s) + std * x0 (0: deterministic; > 0 explores)
     # pld
-    pld_scale: float = 0.1           # residual bound xi: a = clip(a_base + xi tanh(delta), -1, 1); ours
+    pld_scale: float = 0.1           # residual bound xi: a = clip(a_base + xi tanh(delta), -1, 1); ours (--pld-scale)
     pld_penalty: float = 0.0         # weight of ||xi tanh(delta)||^2 in the residual loss (0: none)
     # rlt
     rlt_z_dim: int = 32              # size of the RL token z; ours
-    rlt_beta: float = 0.1            # anchor weight beta of -Q(s, a) + beta ||a - a_ref||^2; ours
+    rlt_beta: float = 0.1            # anchor weight beta of -Q(s, a) + beta ||a - a_ref||^2; ours (--rlt-beta)
     rlt_rec_weight: float = 1.0      # weight of the decoder (reconstruction) loss
     # qam
     qam_inv_temp: float = 0.3        # inverse temperature on grad_a Q (QAM's inv_temp)

@@ -60,6 +60,11 @@ class Config:
     # is that of a draw x0 ~ N(0, I), at 2 (the bound before session 16) twice that, where the frozen flow
     # fails (AIRPODS_NOTES, "DSRL's noise bound")
     dsrl_noise_scale: float = 1.0
+    # PLD's residual bound xi (a = clip(a_base + xi tanh(delta), -1, 1)) and RLT's anchor weight beta
+    # (-Q(s, a) + beta ||a - a_ref||^2), baselines.BaselineConfig.  On AirPods both adapters leave the data at
+    # the defaults (AIRPODS_NOTES, session 17); these flags let that be measured
+    pld_scale: float = 0.1
+    rlt_beta: float = 0.1
     # IQL (iql.py)
     tau: float = 0.7
     gamma: float = 0.99
@@ -158,6 +163,7 @@ FLOAT_FLAGS = {
     "obs_clip": ("obs_clip >= 0 (0: off)", lambda x: x >= 0),
     "critic_dropout": ("0 <= critic_dropout < 1", lambda x: 0 <= x < 1),
     "dsrl_noise_scale": ("dsrl_noise_scale > 0", lambda x: x > 0),
+    "pld_scale": ("pld_scale > 0", lambda x: x > 0), "rlt_beta": ("rlt_beta >= 0", lambda x: x >= 0),
 }
 
 

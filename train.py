@@ -103,7 +103,8 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     opt_c = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay, fused=True)
     ema = copy.deepcopy(actor).requires_grad_(False) if cfg.ema_decay > 0 else None
     bcfg = baselines.BaselineConfig(mu_cons=cfg.mu_cons if cfg.use_cons else 0.0,     # the same L_BC as BC's
-                                    dsrl_noise_scale=cfg.dsrl_noise_scale)
+                                    dsrl_noise_scale=cfg.dsrl_noise_scale, pld_scale=cfg.pld_scale,
+                                    rlt_beta=cfg.rlt_beta)
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
         if method in baselines.METHODS else {}
     return Agent(actor, head, opt_a, opt_c, method, ema, extra, bcfg, CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon))

@@ -243,6 +243,8 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--rho", "0"], "0 < rho <= 1; got 0.0"),
                                       (["--r-fail", "inf"], "--r-fail must be finite; got inf"),
                                       (["--dsrl-noise-scale", "0"], "dsrl_noise_scale > 0; got 0.0"),
+                                      (["--pld-scale", "0"], "pld_scale > 0; got 0.0"),
+                                      (["--rlt-beta", "-1"], "rlt_beta >= 0; got -1.0"),
                                       (["--obs", "relative"], "--obs is for --env airpods"),
                                       (["--max-steps", "50"], "--max-steps is for --env airpods"),
                                       (["--demo-disturbed", "4"], "--demo-disturbed is for --env airpods"),
@@ -296,6 +298,25 @@ def test_dsrl_noise_scale_flag_bounds_the_deployed_noise():
     chunk = baselines.sample_chunk("dsrl", ag.actor, ag.extra, s, torch.randn_like(w), cfg.ode_steps, ag.bcfg)
     assert torch.allclose(chunk, sample_actions(base, s, cfg.ode_steps, x0=w), atol=1e-6)
     assert train.parse_args(["--env", "toy"])[0].dsrl_noise_scale == baselines.BaselineConfig().dsrl_noise_scale == 1.0
+
+
+def test_pld_scale_and_rlt_beta_flags_reach_the_adapters():
+    """--pld-scale bounds PLD's deployed residual at +-xi where tanh is saturated (the chunk is the frozen ODE's
+    plus xi); --rlt-beta reaches RLT's anchor weight.  The defaults are BaselineConfig's."""
+    cfg, _ = train.parse_args(["--env", "toy", "--pld-scale", "0.02", "--rlt-beta", "3"])
+    base = train.make_agent(cfg, 5, 2, "bc").actor
+    pld = train.make_agent(cfg, 5, 2, "pld", base=base)
+    assert pld.bcfg.pld_scale == 0.02 and pld.bcfg.rlt_beta == 3.0
+    torch.nn.init.constant_(pld.extra["residual"][-1].bias, 50.0)          # saturate tanh: every coordinate +xi
+    s, x0 = torch.randn(3, 5), torch.zeros(3, cfg.horizon, 2)
+    a_base = sample_actions(base, s, cfg.ode_steps, x0=x0)
+    chunk = baselines.sample_chunk("pld", pld.actor, pld.extra, s, x0, cfg.ode_steps, pld.bcfg)
+    assert torch.allclose(chunk, (a_base + 0.02).clamp(-1, 1), atol=1e-6)
+    rlt = train.make_agent(cfg, 5, 2, "rlt", base=base)
+    assert rlt.bcfg.rlt_beta == 3.0
+    defaults = train.parse_args(["--env", "toy"])[0]
+    assert (defaults.pld_scale, defaults.rlt_beta) == (baselines.BaselineConfig().pld_scale,
+                                                       baselines.BaselineConfig().rlt_beta) == (0.1, 0.1)
 
 
 def test_dsrl_check_measures_the_noise_bound_and_evaluates_bc_as_the_run_did(tmp_path):
