@@ -62,7 +62,8 @@ class Config:
     dsrl_noise_scale: float = 1.0
     # PLD's residual bound xi (a = clip(a_base + xi tanh(delta), -1, 1)) and RLT's anchor weight beta
     # (-Q(s, a) + beta ||a - a_ref||^2), baselines.BaselineConfig.  On AirPods both adapters leave the data at
-    # the defaults (AIRPODS_NOTES, session 17); these flags let that be measured
+    # these defaults, and at xi 0.02 or beta 1 they still complete no episode (AIRPODS_NOTES, session 17,
+    # "Two levers on the adapters")
     pld_scale: float = 0.1
     rlt_beta: float = 0.1
     # IQL (iql.py)
