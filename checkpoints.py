@@ -18,9 +18,10 @@ import numpy as np
 import torch
 
 from baselines import METHODS as BASELINES, extra_state_dict, load_extra_state
-from config import Config
+from config import Config, iql_cfg
 from data import Normalizer
 from dit import DiTConfig, VelocityField
+from iql import ValueHead
 
 
 def safe_load(path, what, map_location="cpu"):
@@ -160,3 +161,23 @@ def load_policy(path):
                                     dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads))
     actor.load_state_dict(st["actor"])
     return cfg, norm, actor.eval()
+
+
+def load_run(run, phase):
+    """(cfg, norm, EMA actor, raw actor from the checkpoint or None, ValueHead) of a finished AirPods run's
+    phase, for the diagnostics in tools/."""
+    path = os.path.join(run, f"policy_{phase}.pt")
+    if not os.path.exists(path):
+        raise ValueError(f"{path} not found: pass a finished run folder and --phase (e.g. bc_offline, flowdpg_offline)")
+    cfg, norm, actor = load_policy(path)
+    if cfg.env != "airpods":
+        raise ValueError(f"{run} is a {cfg.env} run; this check is for airpods runs")
+    st = safe_load(path, "saved policy")
+    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low), iql_cfg(cfg))
+    head.load_state_dict(st["head"])
+    raw = None
+    ck = os.path.join(run, f"ckpt_{phase}.pt")
+    if os.path.exists(ck):
+        raw = VelocityField(actor.cfg)
+        raw.load_state_dict(safe_load(ck, "checkpoint")["actor"])
+    return cfg, norm, actor.eval(), raw, head.eval()

@@ -13,8 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-import airpods_demos
-import airpods_env  # before anything imports mujoco: it sets MUJOCO_GL=egl
 import toy_env
 from sarm import chunk_reward
 
@@ -48,6 +46,8 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     obs_mode "relative" does (the file itself always holds the 48-D states).  disturbed > 0 (`--demo-disturbed`):
     that many more episodes (seeds n ..), each under one disturbance family in turn, which the demonstrator
     recovers from (airpods_demos.generate_dataset), so that D_off shows recoveries."""
+    import airpods_env                      # MuJoCo is imported by the AirPods task alone, first airpods_env,
+    import airpods_demos                    # which sets MUJOCO_GL=egl for offscreen rendering
     name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
         ("" if noise == 1.0 else f"_noise{noise:g}") + (f"_dist{disturbed}" if disturbed else "")
     path = os.path.join(data_dir, name + ".npz")
@@ -82,7 +82,8 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
 
 
 def airpods_spec(task, obs="state", max_steps=0):
-    A = airpods_env
+    import airpods_env as A                 # first: it sets MUJOCO_GL before MuJoCo is imported
+    import airpods_demos
     if obs not in ("state", "relative"):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
     limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)

@@ -10,7 +10,6 @@ import time
 import numpy as np
 import torch
 
-import airpods_env
 import toy_env
 from data import ENVS
 
@@ -235,7 +234,8 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]
         names = list(next(iter(dist[0].values())))
-        drows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam],
+        from airpods_env import DISTURBANCE_LABELS      # only AirPods runs have disturbance tables
+        drows = [q2_row(DISTURBANCE_LABELS[fam],
                         {k: tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names})
                  for fam in dist[0]]
         text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), recovered/fired pooled over seeds "
@@ -317,7 +317,8 @@ def write_disturbance_table(out, seed, n, run):
     """Table q2_disturbance from out = {family: {policy: eval results}} (rollouts.disturbance_table):
     printed, and saved as disturbance.{md,csv,json} in run."""
     names = list(next(iter(out.values())))
-    rows = [q2_row(airpods_env.DISTURBANCE_LABELS[fam], {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
+    from airpods_env import DISTURBANCE_LABELS          # only AirPods runs have disturbance tables
+    rows = [q2_row(DISTURBANCE_LABELS[fam], {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
             + [" / ".join(f"{res[k].get('n_stage_recovered', '-')}/{res[k]['n_fired']}" for k in names)]
             + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)] for fam, res in out.items()]
     head = ["Disturbance", *names, "Δ", f"stage re-reached ({' / '.join(names)})",

@@ -15,7 +15,6 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-import airpods_env  # before anything imports mujoco: it sets MUJOCO_GL=egl
 from checkpoints import load_policy
 from data import Normalizer, env_spec
 from dit import DiTConfig, VelocityField, sample_actions
@@ -123,6 +122,9 @@ def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     if disturbance:
         if "make_disturbed" not in spec:
             raise ValueError(f"--disturbance needs an env with disturbances (airpods), not {cfg.env}")
+        from airpods_env import DISTURBANCES
+        if disturbance not in DISTURBANCES:
+            raise ValueError(f"--disturbance must be one of {', '.join(DISTURBANCES)}; got {disturbance!r}")
         spec = dict(spec, make=lambda: spec["make_disturbed"](disturbance))
     res, _ = evaluate(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)), n_episodes, seed)
     stem = ("eval_" + os.path.basename(path)[len("policy_"):-len(".pt")] + (f"_{disturbance}" if disturbance else "")
@@ -134,13 +136,25 @@ def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     return {name: res}
 
 
+def run_setting(path, n, seed, T, ex, sigma, corners=False):
+    """The saved policy evaluated from x0 = sigma z (corners: sigma sign(z)), z ~ N(0, I) -> evaluate's results."""
+    cfg, norm, actor = load_policy(path)                # a fresh copy per setting: nothing carries over
+    cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
+    sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * (torch.sign(z) if corners else z))
+    seed = cfg.seed if seed is None else seed
+    res, _ = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
+                      n, seed)
+    return res
+
+
 def disturbance_table(spec, actors, norm, cfg, n, run):
     """Table q2_disturbance: for each of the env's disturbance families, n trials of each policy in
     actors ({"Offline": actor, "+Online": actor}); recovery = end-to-end success among the trials in which
     the disturbance fired (a policy that never reaches the trigger stage is never disturbed).  Writes
     disturbance.{md,csv,json} in run (reports.write_disturbance_table) and returns {family: {policy: results}}."""
+    from airpods_env import DISTURBANCES                # only AirPods has disturbance families
     out, t0 = {}, time.time()
-    for fam in airpods_env.DISTURBANCES:
+    for fam in DISTURBANCES:
         dspec = dict(spec, make=lambda fam=fam: spec["make_disturbed"](fam))
         out[fam] = {}
         for name, actor in actors.items():

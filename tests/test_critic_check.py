@@ -1,8 +1,8 @@
-"""airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q by Eq. (adaptive)."""
+"""tools/airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q by Eq. (adaptive)."""
 import torch
 import torch.nn as nn
 
-from airpods_critic_check import steered_sampler
+from tools.airpods_critic_check import steered_sampler
 from dit import DiTConfig, VelocityField, sample_actions
 from iql import IQLConfig, ValueHead
 

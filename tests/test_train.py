@@ -15,11 +15,12 @@ import torch
 import baselines
 import checkpoints
 import data
-import deploy_check
+import evaluate
 import reports
 import rollouts
 import train
 from dit import sample_actions
+from tools import deploy_check
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env", "toy", "--n-off", "20", "--n-on", "10", "--n-sync", "5", "--n-warmup", "5", "--n-demos", "12",
@@ -58,14 +59,14 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     assert len({r["phase"] for r in rows}) == 4                                              # sarm + 3 phases
     with pytest.raises(ValueError, match="already holds a run"):
         train.main(WITH_PLOTS + ["--run-dir", run])                                          # nothing overwritten
-    # --eval-only: the saved policy, evaluated again without training, gives the same numbers
-    again = train.main(["--eval-only", os.path.join(run, "policy_flowdpg_online.pt")])
+    # evaluate.py policy: the saved policy, evaluated again without training, gives the same numbers
+    again = evaluate.main(["policy", os.path.join(run, "policy_flowdpg_online.pt")])
     assert again["flowdpg_online"] == pytest.approx(results["FlowDPG (+online)"])
     assert os.path.exists(os.path.join(run, "eval_flowdpg_online.md"))
-    # deploy_check.py with the run's own T, execute and x0 scale (the toy draws x0 ~ N(0, I)) is that evaluation
+    # rollouts.run_setting with the run's own T, execute and x0 scale (the toy draws x0 ~ N(0, I)) is that evaluation
     cfg = json.load(open(os.path.join(run, "config.json")))
-    same = deploy_check.run_setting(os.path.join(run, "policy_flowdpg_online.pt"), 3, 0, cfg["ode_steps"],
-                                    cfg["execute"], 1.0)
+    same = rollouts.run_setting(os.path.join(run, "policy_flowdpg_online.pt"), 3, 0, cfg["ode_steps"],
+                                cfg["execute"], 1.0)
     assert same == pytest.approx(results["FlowDPG (+online)"])
     assert deploy_check.parse_setting("8:5:2c", cfg["horizon"]) == (8, 5, 2.0, True)     # x0 = 2 sign(z)
     assert deploy_check.parse_setting("8:5:0.5", cfg["horizon"]) == (8, 5, 0.5, False)
@@ -75,9 +76,9 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     bad = os.path.join(run, "corrupt.pt")
     open(bad, "wb").write(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a saved policy"):
-        train.main(["--eval-only", bad])
+        evaluate.main(["policy", bad])
     with pytest.raises(ValueError, match="needs an env with disturbances"):
-        train.main(["--eval-only", os.path.join(run, "policy_bc_offline.pt"), "--disturbance", "regrasp"])
+        evaluate.main(["policy", os.path.join(run, "policy_bc_offline.pt"), "--disturbance", "regrasp"])
 
 
 def test_methods_draw_one_batch_stream(tmp_path):
@@ -159,7 +160,7 @@ def test_resume_reports_a_finished_phase_s_saved_evaluation(tmp_path, capsys):
 
 
 def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_config(tmp_path):
-    """--summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named by the
+    """evaluate.py summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named by the
     config field that differs; an identical repeat (a re-evaluated offline phase) is kept once; seeds checked."""
     stages = data.ENVS["toy"]("standard")["stage_names"]
 
@@ -177,26 +178,26 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
                         run(f"on{sd}", sd, {"FlowDPG (offline)": fd, "FlowDPG (+online)": on}, n_on=7)])
               for sd, bc, fd, a0, on in ((0, 0.2, 0.5, 0.3, 0.6), (1, 0.4, 0.4, 0.38, 0.5))]
     out = str(tmp_path / "sum")
-    per_seed = train.main(["--summarize", *groups, "--run-dir", out])
+    per_seed = evaluate.main(["summarize", *groups, "--out", out])
     assert [list(r) for r in per_seed] == [["BC", "FlowDPG (offline)", "FlowDPG (offline) [alpha=0.0]",
                                             "FlowDPG (+online)"]] * 2
     text = open(os.path.join(out, "summary.md")).read()
     assert "| FlowDPG (offline) [alpha=0.0] | 30 / 38 | 34.0 ± 5.7 | +10 / -2 | +4.0 ± 8.5 |" in text
     assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +40 / +10 | +25.0 ± 21.2 |" in text
-    base = tmp_path / "seeds"                                   # --summarize DIR: DIR/s<seed>/, one run each
+    base = tmp_path / "seeds"                                   # summarize DIR: DIR/s<seed>/, one run each
     for sd in (0, 1):
         shutil.copytree(tmp_path / f"on{sd}", base / f"s{sd}")
-    assert [list(r) for r in train.main(["--summarize", str(base)])] == [["FlowDPG (offline)", "FlowDPG (+online)"]] * 2
+    assert [list(r) for r in evaluate.main(["summarize", str(base)])] == [["FlowDPG (offline)", "FlowDPG (+online)"]] * 2
     assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +10 / +10 | +10.0 ± 0.0 |" in open(base / "summary.md").read()
     with pytest.raises(ValueError, match="one argument is one seed"):
-        train.main(["--summarize", groups[0] + "," + groups[1].split(",")[0], "--run-dir", out])
+        evaluate.main(["summarize", groups[0] + "," + groups[1].split(",")[0], "--out", out])
     with pytest.raises(ValueError, match="has the rows"):
-        train.main(["--summarize", groups[0], groups[1].rsplit(",", 1)[0], "--run-dir", out])
+        evaluate.main(["summarize", groups[0], groups[1].rsplit(",", 1)[0], "--out", out])
     with pytest.raises(FileNotFoundError, match="no finished run"):
-        train.main(["--summarize", groups[0] + "," + str(tmp_path), "--run-dir", out])
+        evaluate.main(["summarize", groups[0] + "," + str(tmp_path), "--out", out])
     (tmp_path / "a01" / "results.json").write_text("{truncated")
     with pytest.raises(ValueError, match="a01: config.json or results.json is not valid JSON"):
-        train.main(["--summarize", groups[0], groups[1], "--run-dir", out])
+        evaluate.main(["summarize", groups[0], groups[1], "--out", out])
 
 
 def test_seed_summary_prints_the_paired_difference(tmp_path):
@@ -320,9 +321,9 @@ def test_pld_scale_and_rlt_beta_flags_reach_the_adapters():
 
 
 def test_dsrl_check_measures_the_noise_bound_and_evaluates_bc_as_the_run_did(tmp_path):
-    """dsrl_check.py on a tiny DSRL run: ||pi_w(s)|| within its bound scale sqrt(H A), and its "x0 ~ N(0, I)" row
+    """tools/dsrl_check.py on a tiny DSRL run: ||pi_w(s)|| within its bound scale sqrt(H A), and its "x0 ~ N(0, I)" row
     is the run's own BC row (the toy deploys from x0 ~ N(0, I): same policy, noise draws and episodes)."""
-    import dsrl_check
+    from tools import dsrl_check
     run = str(tmp_path / "run")
     res = train.main(TINY + ["--method", "dsrl", "--dsrl-noise-scale", "0.5", "--run-dir", run])
     norms, rows = dsrl_check.main([run, "--episodes", "3", "--scales", "0.5", "3"])
@@ -353,7 +354,7 @@ def test_a_crafted_file_cannot_run_code(tmp_path):
     for name in ("policy_x.pt", "ckpt_x.pt"):
         torch.save({"actor": _Crafted(marker), "config": {}}, str(tmp_path / name))
     with pytest.raises(ValueError, match="is refused: it holds objects other than tensors") as e:
-        train.main(["--eval-only", str(tmp_path / "policy_x.pt")])
+        evaluate.main(["policy", str(tmp_path / "policy_x.pt")])
     assert "\n" not in str(e.value)
     cfg, _ = train.parse_args(["--env", "toy"])
     with pytest.raises(ValueError, match="is refused") as e:
@@ -399,7 +400,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     env, dist = data.env_spec(cfg)["make"](), data.env_spec(cfg)["make_disturbed"]("reopen")
     default = data.env_spec(train.parse_args(["--env", "airpods"])[0])["make"]()
     assert (env.max_steps, dist.max_steps, default.max_steps) == (40, 40, 600)
-    assert json.load(open(os.path.join(run, "config.json")))["max_steps"] == 40    # --disturbance-table reuses it
+    assert json.load(open(os.path.join(run, "config.json")))["max_steps"] == 40    # evaluate.py disturbances reuses it
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
     assert os.path.exists(tmp_path / "data" / "airpods_demos_easy_n3.npz")            # the preset's task
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
@@ -415,19 +416,19 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
             assert 0 <= r["n_recovered"] <= r["n_fired"] <= 2
     text = open(os.path.join(run, "disturbance.md")).read()
     assert "Re-grasp (object replaced in tray)" in text and "| Offline | +Online | Δ |" in text
-    again = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])   # later, from the saved run
+    again = evaluate.main(["disturbances", run, "--trials", "2"])   # later, from the saved run
     assert again["reopen"]["Offline"]["n_fired"] == dist["reopen"]["Offline"]["n_fired"]
     assert list(again["reopen"]) == ["BC", "Offline", "+Online"]                  # every saved policy, BC too
     os.remove(os.path.join(run, "policy_flowdpg_online.pt"))                      # a run of offline phases only
     os.remove(os.path.join(run, "policy_flowdpg_offline.pt"))
-    bc_only = train.main(["--disturbance-table", run, "--disturbance-trials", "2"])
+    bc_only = evaluate.main(["disturbances", run, "--trials", "2"])
     assert list(bc_only["reopen"]) == ["BC"]
     assert [bc_only["reopen"]["BC"][k] for k in ("n_fired", "n_recovered", "success", "avg", "return")] == \
         [again["reopen"]["BC"][k] for k in ("n_fired", "n_recovered", "success", "avg", "return")]
     assert "| BC | Δ |" in open(os.path.join(run, "disturbance.md")).read()
     os.remove(os.path.join(run, "policy_bc_offline.pt"))
     with pytest.raises(FileNotFoundError, match="holds none of policy_bc_offline.pt"):
-        train.main(["--disturbance-table", run])
+        evaluate.main(["disturbances", run])
 
 
 def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
@@ -449,8 +450,8 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     assert list(res) == ["BC"]
     cfg, norm, actor = load_policy(os.path.join(run, "policy_bc_offline.pt"))
     assert cfg.obs == "relative" and len(norm.obs_mean) == actor.cfg.state_dim == E.OBS_DIM + E.REL_DIM
-    # online_data_check.py on this run: the demonstrations' row, then both execute lengths' two window kinds
-    import online_data_check
+    # tools/online_data_check.py on this run: the demonstrations' row, then both execute lengths' two window kinds
+    from tools import online_data_check
     ep = [{"actions": np.zeros((3, 1))}, {"actions": np.zeros((2, 1))}]
     np.testing.assert_array_equal(online_data_check.window_starts(ep), [0, 1, 2, 0, 1])
     online_data_check.main([run, "--phase", "bc_offline", "--episodes", "1", "--n", "16"])
@@ -670,7 +671,7 @@ def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
         pol = torch.load(run / f"policy_{m}_online.pt", weights_only=True)
         assert pol["method"] == m and all(torch.equal(bc[k], pol["actor"][k]) for k in bc)
     with pytest.raises(ValueError, match="is a dsrl policy"):
-        train.main(["--eval-only", str(run / "policy_dsrl_online.pt")])
+        evaluate.main(["policy", str(run / "policy_dsrl_online.pt")])
     cfgs = [json.load(open(tmp_path / "all" / d / "s0" / "config.json")) for d in ("w_o_L_cons", "w_o_both", "w_o_stage")]
     assert (cfgs[0]["use_cons"], cfgs[0]["adaptive"], cfgs[1]["use_cons"], cfgs[1]["adaptive"]) == (False, True, False, False)
     assert (cfgs[2]["use_stage"], cfgs[2]["use_progress"], cfgs[0]["use_stage"]) == (False, True, True)

@@ -11,7 +11,7 @@ check reads two things from a finished auxiliary-module run (tables.py) or any r
    corners of the actor's box, x0 = c * sign(N(0, I)) for each c of --scales: if the corners at c = noise_scale
    fail where c = 1 does not, a saturated noise actor alone takes the success away.
 
-    python dsrl_check.py runs/airpods-table-main/auxiliary_module/s0 --episodes 50 --scales 1 2
+    python -m tools.dsrl_check runs/airpods-table-main/auxiliary_module/s0 --episodes 50 --scales 1 2
 """
 import argparse
 import json
@@ -20,7 +20,7 @@ import os
 import numpy as np
 
 from checkpoints import load_policy
-from deploy_check import run_setting
+from rollouts import run_setting
 
 
 def noise_norms(run):

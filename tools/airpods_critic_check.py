@@ -1,8 +1,8 @@
 """Critic diagnostics of a finished AirPods run (issue 9, step 3): does the learned critic carry what
 FlowDPG's shift needs?
 
-    python airpods_critic_check.py runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
-    python airpods_critic_check.py runs/RUN --steer 0 0.01 0.03 [--steer-dims right-xyz]    # (e) alone
+    python -m tools.airpods_critic_check runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
+    python -m tools.airpods_critic_check runs/RUN --steer 0 0.01 0.03 [--steer-dims right-xyz]    # (e) alone
 
 On the run's own offline chunks (o_t, x1 = a_{t:t+H}), all of them for (a), a fixed random subset of --n for
 (b)-(d), with the run's saved twin critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor, the trained
@@ -38,34 +38,15 @@ import torch
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, demo_script
-from checkpoints import load_policy, safe_load
+from checkpoints import load_run
 from data import chunk_episodes, env_spec
 from dit import VelocityField, sample_actions
 from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from iql import ValueHead
 from rollouts import evaluate, make_policy, rollout
-from train import flowdpg_cfg, iql_cfg
+from config import flowdpg_cfg
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
-
-
-def load_run(run, phase):
-    """(cfg, norm, EMA actor, raw actor from the checkpoint or None, ValueHead) of a finished airpods run."""
-    path = os.path.join(run, f"policy_{phase}.pt")
-    if not os.path.exists(path):
-        raise ValueError(f"{path} not found: pass a finished run folder and --phase (e.g. bc_offline, flowdpg_offline)")
-    cfg, norm, actor = load_policy(path)
-    if cfg.env != "airpods":
-        raise ValueError(f"{run} is a {cfg.env} run; this check is for airpods runs")
-    st = safe_load(path, "saved policy")
-    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low), iql_cfg(cfg))
-    head.load_state_dict(st["head"])
-    raw = None
-    ck = os.path.join(run, f"ckpt_{phase}.pt")
-    if os.path.exists(ck):
-        raw = VelocityField(actor.cfg)
-        raw.load_state_dict(safe_load(ck, "checkpoint")["actor"])
-    return cfg, norm, actor.eval(), raw, head.eval()
 
 
 def replay_attempts(demos, task, noise=1.0):

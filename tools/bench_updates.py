@@ -1,9 +1,9 @@
 """Benchmark (not a test): time and memory of one learner update: the actor's (FlowDPG vs BPTT-DPG vs
 adjoint-DPG vs BC) and the critics'.
 
-    python bench_updates.py                              # CPU-sized DiT, T = 4, 12, 32
-    python bench_updates.py --preset paper --device cuda --steps 12    # the paper's sizes on a GPU
-    python bench_updates.py --preset paper --device cpu --steps 12 --repeats 1 --batch 8   # the same on CPU, small batch
+    python -m tools.bench_updates                              # CPU-sized DiT, T = 4, 12, 32
+    python -m tools.bench_updates --preset paper --device cuda --steps 12    # the paper's sizes on a GPU
+    python -m tools.bench_updates --preset paper --device cpu --steps 12 --repeats 1 --batch 8   # the same on CPU, small batch
 
 One actor update = forward, backward and AdamW step of the actor, on the same DiT, critic and batch.
   bc       flow-matching BC (lambda = 0, no critic)

@@ -3,8 +3,8 @@ critics, V and the EMA targets) of every method of the comparison tables, at a p
 several ODE step counts T and batch sizes.  It says where the tables' training time goes and what a cheaper
 table preset would save (issue 11 asks for the three toy tables over three seeds in about 45 minutes).
 
-    OMP_NUM_THREADS=1 python bench_tables.py                        # the toy preset; T 8 and 4; batch 128 and 64
-    OMP_NUM_THREADS=1 python bench_tables.py --env airpods --steps 8 --batches 128
+    OMP_NUM_THREADS=1 python -m tools.bench_tables                        # the toy preset; T 8 and 4; batch 128 and 64
+    OMP_NUM_THREADS=1 python -m tools.bench_tables --env airpods --steps 8 --batches 128
 
 The batches are synthetic, with the env's observation and action sizes (the time does not depend on the
 values).  In every repeat the methods run one after the other, so that machine noise hits them alike; the

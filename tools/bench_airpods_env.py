@@ -1,7 +1,7 @@
 """Throughput of airpods_env.AirPodsEnv: env steps/s (controller + Python + physics) next to raw mj_step/s on
 the same scene, the same states and the same number of substeps.
 
-    OMP_NUM_THREADS=1 python bench_airpods_env.py [--repeats 5] [--seed 0] [--pixels]
+    OMP_NUM_THREADS=1 python -m tools.bench_airpods_env [--repeats 5] [--seed 0] [--pixels]
 
 Method: one noise-off scripted demonstration (seed) is rolled out once to record its actions and, just before
 every physics call, the full simulation state (mj_getState, mjSTATE_INTEGRATION: qpos, qvel, act, ctrl,

@@ -1,7 +1,7 @@
 """Deployment settings of a saved flow policy (issue 9, step 1): re-evaluate it with other ODE steps T, another
 executed length, or another starting noise scale, without retraining.
 
-    python deploy_check.py runs/RUN/policy_bc_offline.pt --episodes 50 --settings 8:5:0 16:5:0 8:3:0 8:5:0.5
+    python -m tools.deploy_check runs/RUN/policy_bc_offline.pt --episodes 50 --settings 8:5:0 16:5:0 8:3:0 8:5:0.5
 
 Each setting is T:EXECUTE:SIGMA.  The chunk is still a pure ODE solve (dit.sample_actions, T Euler steps, no
 critic) started from x0 = SIGMA * z, z ~ N(0, I): SIGMA 0 is the airpods preset's rule (--x0-zero), SIGMA 1
@@ -18,13 +18,8 @@ import math
 import os
 import time
 
-import torch
-
-import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from checkpoints import load_policy
-from data import env_spec
-from dit import sample_actions
-from rollouts import evaluate, make_policy
+from rollouts import run_setting
 
 
 def parse_setting(text, horizon):
@@ -38,17 +33,6 @@ def parse_setting(text, horizon):
     if T <= 0 or not 0 <= ex <= horizon or not 0 <= sigma < math.inf:
         raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, finite SIGMA >= 0")
     return T, ex, sigma, corners
-
-
-def run_setting(path, n, seed, T, ex, sigma, corners=False):
-    """The saved policy evaluated from x0 = sigma z (corners: sigma sign(z)), z ~ N(0, I) -> evaluate's results."""
-    cfg, norm, actor = load_policy(path)                # a fresh copy per setting: nothing carries over
-    cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
-    sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * (torch.sign(z) if corners else z))
-    seed = cfg.seed if seed is None else seed
-    res, _ = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
-                      n, seed)
-    return res
 
 
 def main(argv=None):

@@ -1,7 +1,7 @@
 """What the online phase's data asks of the actor (issue 9, step 4): L_BC of a finished AirPods run's actor on
 its own exploratory rollouts, against L_BC on the demonstrations.
 
-    python online_data_check.py runs/RUN [--phase flowdpg_offline] [--episodes 16] [--n 2048] [--seed 0]
+    python -m tools.online_data_check runs/RUN [--phase flowdpg_offline] [--episodes 16] [--n 2048] [--seed 0]
                                 [--obs-clip Z]
 
 The online phase of Algorithm alg:main trains the actor on 1:1 batches of D_off and D_on, and on AirPods L_BC
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from airpods_critic_check import load_run
+from checkpoints import load_run
 from data import chunk_episodes, env_spec
 from flowdpg import flow_terms, sq_norm
 from rollouts import make_policy, rollout

@@ -1,0 +1,114 @@
+"""The committed results: one small JSON file per measured table under results/, with the command that printed
+it, the commit it ran at, the CPU and the date.  The README's tables and docs/results.md are printed from these
+files, never typed: a test checks that each README table equals its file.
+
+    python -m tools.results record toy_main runs/toy-seeds/summary --command "python train.py ..." --wall-s 812
+    python -m tools.results                  # rewrite docs/results.md and the README's result blocks from results/
+
+A README block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`.
+"""
+import argparse
+import datetime
+import glob
+import json
+import os
+import re
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "results")
+BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+
+
+def cpu_model():
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+    return platform.processor() or platform.machine()
+
+
+def head_commit():
+    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    return out.stdout.strip() or "unknown"
+
+
+def load(name):
+    path = os.path.join(RESULTS, f"{name}.json")
+    if not os.path.exists(path):
+        raise SystemExit(f"results: {path} not found (python -m tools.results record {name} ...)")
+    with open(path) as f:
+        return json.load(f)
+
+
+def render(res):
+    """A result as the README and docs/results.md show it: its title, the table as the pipeline printed it, and
+    one provenance line."""
+    wall = f", {res['wall_s'] / 60:.0f} min wall" if res.get("wall_s") else ""
+    return (f"**{res['title']}**\n\n{res['text'].strip()}\n\n"
+            f"Printed by `{res['command']}` at commit {res['commit'][:7]}, {res['cpu']}, {res['date']}{wall}."
+            + (f" {res['note']}" if res.get("note") else "") + "\n")
+
+
+def record(name, stem, command, title, wall_s=None, commit=None, note=None):
+    """results/<name>.json from a table the pipeline wrote: <stem>.md (its text) and <stem>.json (its numbers)."""
+    for ext in (".md", ".json"):
+        if not os.path.exists(stem + ext):
+            raise SystemExit(f"results: {stem + ext} not found: pass a finished table's path without its ending")
+    res = {"title": title, "command": command, "commit": commit or head_commit(), "cpu": cpu_model(),
+           "date": datetime.date.today().isoformat(), "wall_s": wall_s, "note": note,
+           "text": open(stem + ".md").read(), "data": json.load(open(stem + ".json"))}
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, f"{name}.json"), "w") as f:
+        json.dump(res, f, indent=1)
+        f.write("\n")
+    return res
+
+
+def readme_blocks(text):
+    """{name: body} of the result blocks in a README's text."""
+    return {m["name"]: m["body"] for m in BLOCK.finditer(text)}
+
+
+def write_all():
+    """docs/results.md from every file in results/, and each README block from its file."""
+    names = sorted(os.path.basename(p)[:-len(".json")] for p in glob.glob(os.path.join(RESULTS, "*.json")))
+    doc = ["# Results", "", "Every table here is printed from its file in `results/` by `python -m tools.results`; "
+           "the README quotes some of them. Each names the command that printed it, the commit, the CPU and the date.",
+           ""]
+    doc += [render(load(n)) for n in names]
+    with open(os.path.join(ROOT, "docs", "results.md"), "w") as f:
+        f.write("\n".join(doc))
+    readme = os.path.join(ROOT, "README.md")
+    text = open(readme).read()
+    new = BLOCK.sub(lambda m: m.group(1) + render(load(m["name"])) + m.group(4), text)
+    with open(readme, "w") as f:
+        f.write(new)
+    print(f"results: docs/results.md ({len(names)} tables) and {len(readme_blocks(new))} README blocks written")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="record a measured table under results/, or print them all")
+    sub = p.add_subparsers(dest="what")
+    rec = sub.add_parser("record", help="results/NAME.json from a finished table (STEM.md and STEM.json)")
+    rec.add_argument("name")
+    rec.add_argument("stem", help="e.g. runs/toy-seeds/summary or runs/toy-tables/table_main")
+    rec.add_argument("--command", required=True, help="the command that printed it, exactly as run")
+    rec.add_argument("--title", required=True)
+    rec.add_argument("--wall-s", type=float, default=None, help="its wall time")
+    rec.add_argument("--commit", default=None, help="the commit it ran at (default: HEAD)")
+    rec.add_argument("--note", default=None, help="one sentence on how it ran (load, machine)")
+    args = p.parse_args(argv)
+    if args.what == "record":
+        if not re.fullmatch(r"[a-z0-9_]+", args.name):
+            p.error(f"NAME must be lowercase letters, digits and _, got {args.name!r}")
+        record(args.name, args.stem, args.command, args.title, args.wall_s, args.commit, args.note)
+    write_all()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
