@@ -54,14 +54,16 @@ def render(res):
             + (f" {res['note']}" if res.get("note") else "") + "\n")
 
 
-def record(name, stem, command, title, wall_s=None, commit=None, note=None):
-    """results/<name>.json from a table the pipeline wrote: <stem>.md (its text) and <stem>.json (its numbers)."""
-    for ext in (".md", ".json"):
-        if not os.path.exists(stem + ext):
-            raise SystemExit(f"results: {stem + ext} not found: pass a finished table's path without its ending")
+def record(name, stem, command, title, wall_s=None, commit=None, note=None, code=False):
+    """results/<name>.json from a table the pipeline wrote: <stem>.md (its text) and, where there is one,
+    <stem>.json (its numbers).  code: the text is a program's printout, shown as a code block."""
+    if not os.path.exists(stem + ".md"):
+        raise SystemExit(f"results: {stem}.md not found: pass a finished table's path without its ending")
+    text = open(stem + ".md").read().strip()
     res = {"title": title, "command": command, "commit": commit or head_commit(), "cpu": cpu_model(),
            "date": datetime.date.today().isoformat(), "wall_s": wall_s, "note": note,
-           "text": open(stem + ".md").read(), "data": json.load(open(stem + ".json"))}
+           "text": f"```\n{text}\n```" if code else text,
+           "data": json.load(open(stem + ".json")) if os.path.exists(stem + ".json") else None}
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, f"{name}.json"), "w") as f:
         json.dump(res, f, indent=1)
@@ -102,11 +104,12 @@ def main(argv=None):
     rec.add_argument("--wall-s", type=float, default=None, help="its wall time")
     rec.add_argument("--commit", default=None, help="the commit it ran at (default: HEAD)")
     rec.add_argument("--note", default=None, help="one sentence on how it ran (load, machine)")
+    rec.add_argument("--code", action="store_true", help="the text is a printout: show it as a code block")
     args = p.parse_args(argv)
     if args.what == "record":
         if not re.fullmatch(r"[a-z0-9_]+", args.name):
             p.error(f"NAME must be lowercase letters, digits and _, got {args.name!r}")
-        record(args.name, args.stem, args.command, args.title, args.wall_s, args.commit, args.note)
+        record(args.name, args.stem, args.command, args.title, args.wall_s, args.commit, args.note, args.code)
     write_all()
 
 

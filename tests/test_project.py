@@ -1,0 +1,133 @@
+"""The project's promises about itself: the README's result tables are its committed files, no file names a
+work period or an issue number, the toy runs without MuJoCo, and the import graph runs one way."""
+import ast
+import glob
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from tools import results  # noqa: E402
+
+
+def tracked(*patterns):
+    out = subprocess.run(["git", "ls-files", "--", *patterns], cwd=ROOT, capture_output=True, text=True)
+    files = out.stdout.split()
+    assert out.returncode == 0 and files, out.stderr
+    return files
+
+
+def test_readme_tables_are_the_committed_results():
+    """Each README block between <!-- results:NAME --> markers is results/NAME.json rendered, so a number typed
+    by hand fails; and the README quotes a table for each environment."""
+    blocks = results.readme_blocks(open(os.path.join(ROOT, "README.md")).read())
+    assert {"toy_main", "airpods_main"} <= set(blocks), sorted(blocks)
+    for name, body in blocks.items():
+        assert body == results.render(results.load(name)), f"README block {name} differs from results/{name}.json"
+    docs = open(os.path.join(ROOT, "docs", "results.md")).read()
+    for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
+        res = results.load(os.path.basename(path)[:-len(".json")])
+        assert results.render(res) in docs, f"docs/results.md is stale for {path} (python -m tools.results)"
+        assert res["command"].startswith(("python ", "OMP_NUM_THREADS")) and re.fullmatch(r"[0-9a-f]{40}", res["commit"])
+
+
+def test_tables_are_printed_from_their_numbers():
+    """A table's text is what the pipeline prints from its numbers: a seed summary's Overall column and paired
+    table follow from its per-seed results (reports.summarize_seeds), a single run's rows from its results."""
+    import numpy as np
+
+    from reports import paired_table
+    checked = 0
+    for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
+        res = results.load(os.path.basename(path)[:-len(".json")])
+        if res["data"] is None:                                  # a printout (a benchmark), not a table
+            continue
+        if "seeds" not in res["data"]:                           # one run: results.json, {row: results}
+            for name, r in res["data"].items():
+                assert f"| {name} |" in res["text"] and f"| {100 * r['success']:.0f}% |" in res["text"], (path, name)
+            checked += 1
+            continue
+        per_seed, seeds = res["data"]["results"], res["data"]["seeds"]
+        if len(per_seed) > 1:
+            assert paired_table(per_seed, seeds) in res["text"], path
+        for name in per_seed[0]:
+            x = 100 * np.array([r[name]["success"] for r in per_seed])
+            sd = x.std(ddof=1) if len(x) > 1 else 0.0
+            assert f"| {name} |" in res["text"] and f"{x.mean():.0f} ± {sd:.0f}%" in res["text"], (path, name)
+        checked += 1
+    assert checked >= 2
+
+
+HISTORY = re.compile(r"\bsessions? [0-9]|\bissues? #?[0-9]|\bissue #[0-9]|AIRPODS_NOTES", re.I)
+HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
+
+
+def test_no_file_names_a_work_period_or_an_issue():
+    hits = [f"{path}:{i}: {line.strip()}" for path in tracked("README.md", "docs/*", "*.py")
+            for i, line in enumerate(open(os.path.join(ROOT, path)), 1) if HISTORY.search(line)]
+    assert not hits, "\n".join(hits[:10])
+    # commit hashes only in the generated provenance lines
+    prose = results.BLOCK.sub("", open(os.path.join(ROOT, "README.md")).read())
+    prose = re.sub(r"(?m)^Printed by `.*$", "", open(os.path.join(ROOT, "docs", "results.md")).read()) + prose
+    for path in tracked("docs/*.md"):
+        if not path.endswith("results.md"):
+            prose += open(os.path.join(ROOT, path)).read()
+    assert not HASH.findall(prose), HASH.findall(prose)[:5]
+
+
+@pytest.mark.slow
+def test_the_toy_runs_without_mujoco(tmp_path):
+    """python train.py --env toy with MuJoCo unimportable: a tiny run trains and evaluates, and never imports it."""
+    code = ("import sys; sys.modules['mujoco'] = None; sys.argv = ['train.py']; import train; "
+            "res = train.main(['--env', 'toy', '--n-off', '6', '--n-on', '4', '--n-sync', '2', '--n-warmup', '2', "
+            "'--n-demos', '6', '--eval-episodes', '2', '--sarm-steps', '5', '--log-every', '2', '--rollout-every', '2', "
+            "'--rollout-episodes', '1', '--batch-size', '8', '--no-plots', '--run-dir', sys.argv[0] + '_run']); "
+            "assert list(res) == ['BC', 'FlowDPG (offline)', 'FlowDPG (+online)'], res; "
+            "assert 'mujoco' not in {m for m in sys.modules if sys.modules[m] is not None}; print('ok')")
+    code = code.replace("sys.argv[0] + '_run'", repr(str(tmp_path / "run")))
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+    blocked = subprocess.run([sys.executable, "-c", "import sys; sys.modules['mujoco'] = None; import airpods_env"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert blocked.returncode != 0 and "mujoco" in blocked.stderr        # the block itself works
+
+
+def imports_of(path, local):
+    """The local modules a file imports at its top level (not inside functions: those are lazy on purpose)."""
+    tree = ast.parse(open(path).read())
+    names = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module.split(".")[0])
+    return names & local
+
+
+def test_import_graph_runs_one_way():
+    """The pipeline's top-level imports form no cycle, nothing in the pipeline imports tools/, and the tools
+    import pipeline modules only, never each other."""
+    top = {os.path.basename(p)[:-3]: p for p in glob.glob(os.path.join(ROOT, "*.py"))}
+    graph = {name: imports_of(path, set(top) | {"tools"}) for name, path in top.items()}
+    assert all("tools" not in deps for deps in graph.values()), graph
+    state = {}
+
+    def visit(n, stack):
+        state[n] = "open"
+        for d in graph.get(n, ()):
+            assert state.get(d) != "open", f"import cycle: {' -> '.join(stack + [n, d])}"
+            if d not in state:
+                visit(d, stack + [n])
+        state[n] = "done"
+    for n in graph:
+        if n not in state:
+            visit(n, [])
+    tools = {os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "tools", "*.py"))} - {"__init__"}
+    for t in tools:
+        text = open(os.path.join(ROOT, "tools", f"{t}.py")).read()
+        assert not re.search(r"^\s*(from tools|import tools|from \.)", text, re.M), t
+        assert not re.search(r"^\s*(from|import) (" + "|".join(tools) + r")\b", text, re.M), t
