@@ -33,12 +33,12 @@ import zipfile
 
 import numpy as np
 
+# airpods_env first: it sets MUJOCO_GL=egl before mujoco is imported
 from airpods_env import (ACTION_DIM, CONTROL_HZ, DISTURBANCES, DPOS_SCALE, DYAW_SCALE, MAX_STEPS, OBS_DIM,  # isort: skip
-                         OBS_LAYOUT, PHYSICS_DT, STAGE_NAMES, SUBSTEPS, TASKS, AirPodsEnv, Task)  # first: sets MUJOCO_GL=egl
+                         OBS_LAYOUT, PHYSICS_DT, STAGE_NAMES, SUBSTEPS, TASKS, AirPodsEnv, Task)
 import mujoco  # noqa: E402
-from airpods_scripted import (DemoNoise, clearance_sweep, demo_table, disturbance_table, format_demo_table,
-                              run_demo)
 
+from airpods_scripted import DemoNoise, clearance_sweep, demo_table, disturbance_table, format_demo_table, run_demo
 
 # ----------------------------------------------------------------------------------------------------
 # Datasets
@@ -74,7 +74,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     families = [None] * episodes + [DISTURBANCES[i % len(DISTURBANCES)] for i in range(disturbed)]
     envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}   # None: the undisturbed env
     cols = {k: [] for k in _STEP_KEYS}
-    eps = {k: [] for k in _EP_KEYS}
+    ep_cols = {k: [] for k in _EP_KEYS}
     n_fired, t0 = 0, time.time()
     for e, fam in enumerate(families):
         seed = seed0 + e
@@ -95,16 +95,16 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
         st = np.zeros(n, bool)
         st[0] = True
         cols["episode_starts"].append(st)
-        eps["episode_seeds"].append(seed)
-        eps["episode_lengths"].append(n)
-        eps["episode_success"].append(r["success"])
-        eps["episode_max_stage"].append(r["max_stage"])
+        ep_cols["episode_seeds"].append(seed)
+        ep_cols["episode_lengths"].append(n)
+        ep_cols["episode_success"].append(r["success"])
+        ep_cols["episode_max_stage"].append(r["max_stage"])
         if verbose and ((e + 1) % 10 == 0 or e + 1 == len(families)):
-            sr = np.mean(eps["episode_success"])
+            sr = np.mean(ep_cols["episode_success"])
             print(f"[generate] {e + 1}/{len(families)} episodes, success so far {sr:.0%}, "
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
-    arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in eps.items()})
+    arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in ep_cols.items()})
     meta = dataset_metadata(noise, len(families), seed0, envs[None].task)
     meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
                 generation_seconds=round(time.time() - t0, 1), n_disturbed=disturbed,
@@ -112,7 +112,7 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     arrays["meta_json"] = np.array(json.dumps(meta))
     d = os.path.dirname(os.path.abspath(out))
     os.makedirs(d, exist_ok=True)
-    out = out if out.endswith(".npz") else out + ".npz"   # np.savez's naming rule, as before the atomic write
+    out = out if out.endswith(".npz") else out + ".npz"   # the .npz suffix np.savez would add
     tmp = f"{out}.{os.getpid()}.tmp"           # atomic: a kill mid-write, or two runs generating at once, never
     try:                                         # leave a half-written file where the next run would read it
         with open(tmp, "wb") as f:
@@ -158,7 +158,8 @@ def load_dataset(path: str) -> dict:
     E = len(data["episode_lengths"])
     for k, dt in _EP_KEYS.items():
         if data[k].shape != (E,) or data[k].dtype != dt:
-            raise ValueError(f"{path}: {k} has shape {data[k].shape} dtype {data[k].dtype}, expected ({E},) {np.dtype(dt)}")
+            raise ValueError(f"{path}: {k} has shape {data[k].shape} dtype {data[k].dtype}, "
+                             f"expected ({E},) {np.dtype(dt)}")
     for k in ("obs", "actions", "rewards"):
         if not np.all(np.isfinite(data[k])):
             raise ValueError(f"{path}: {k} contains NaN or inf")
@@ -341,8 +342,8 @@ def bc_check(data_path: str, eval_seeds: int = 20, seed0: int = 5000, train_step
                              "insert_attempts_per_pod": float("nan")}}
 
 
-def _noise_from_args(a) -> DemoNoise:
-    return DemoNoise.off() if a.noise == "off" else DemoNoise()
+def _noise_from_args(args) -> DemoNoise:
+    return DemoNoise.off() if args.noise == "off" else DemoNoise()
 
 
 def main(argv=None):
@@ -355,7 +356,8 @@ def main(argv=None):
     g.add_argument("--noise", choices=["default", "off"], default="default")
     g.add_argument("--task", choices=list(TASKS), default="standard", help="difficulty (Task)")
     g.add_argument("--disturbed", type=int, default=0,
-                   help="this many more episodes, each under one disturbance family in turn, recovered by the demonstrator")
+                   help="this many more episodes, each under one disturbance family in turn, recovered by the "
+                        "demonstrator")
     t = sub.add_parser("demo-table", help="per-stage success of the scripted demonstrator")
     t.add_argument("--seeds", type=int, default=50)
     t.add_argument("--seed0", type=int, default=1000)
@@ -374,24 +376,25 @@ def main(argv=None):
     bc.add_argument("--data", default="data/airpods_demos.npz")
     bc.add_argument("--seeds", type=int, default=20)
     bc.add_argument("--steps", type=int, default=15000)
-    a = p.parse_args(argv)
-    if a.cmd == "generate":
+    args = p.parse_args(argv)
+    if args.cmd == "generate":
         t0 = time.time()
-        meta = generate_dataset(a.out, a.episodes, a.seed0, _noise_from_args(a), task=a.task, disturbed=a.disturbed)
-        print(f"wrote {a.out}: {meta['n_steps']} steps, {meta['n_episodes']} episodes ({a.disturbed} disturbed, "
+        meta = generate_dataset(args.out, args.episodes, args.seed0, _noise_from_args(args), task=args.task,
+                                disturbed=args.disturbed)
+        print(f"wrote {args.out}: {meta['n_steps']} steps, {meta['n_episodes']} episodes ({args.disturbed} disturbed, "
               f"{meta['n_disturbance_fired']} fired), success {meta['success_rate']:.0%}, "
               f"{time.time() - t0:.1f}s")
-    elif a.cmd == "demo-table":
-        print(format_demo_table(demo_table(a.seeds, a.seed0, task=a.task)))
-    elif a.cmd == "disturbance-table":
-        print(disturbance_table(a.seeds, a.seed0, _noise_from_args(a)))
-    elif a.cmd == "clearance-sweep":
-        print(clearance_sweep(a.seed))
-    elif a.cmd == "bc-check":
-        print(format_demo_table(bc_check(a.data, a.seeds, train_steps=a.steps)))
-    elif a.cmd == "media":
+    elif args.cmd == "demo-table":
+        print(format_demo_table(demo_table(args.seeds, args.seed0, task=args.task)))
+    elif args.cmd == "disturbance-table":
+        print(disturbance_table(args.seeds, args.seed0, _noise_from_args(args)))
+    elif args.cmd == "clearance-sweep":
+        print(clearance_sweep(args.seed))
+    elif args.cmd == "bc-check":
+        print(format_demo_table(bc_check(args.data, args.seeds, train_steps=args.steps)))
+    elif args.cmd == "media":
         t0 = time.time()
-        r = make_media(a.out, a.seed, _noise_from_args(a))
+        r = make_media(args.out, args.seed, _noise_from_args(args))
         print(f"wrote {r['gif'] or ''} {r['sheet']}: {r['frames']} frames, demo success={r['success']} "
               f"(stage {r['max_stage']}/8, {r['steps']} steps), {time.time() - t0:.1f}s")
 

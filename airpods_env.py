@@ -13,7 +13,7 @@ The scene is an MJCF string built in this file (`build_mjcf`); nothing is downlo
 Control choice
 --------------
 Per-arm end-effector DELTA targets -> damped-least-squares (DLS) IK -> joint position actuators.
-Why: a flow-matching policy predicts chunks of H actions (CONVENTIONS.md, shapes (B, H, A)); a 10-D,
+Why: a flow-matching policy predicts chunks of H actions (docs/conventions.md, shapes (B, H, A)); a 10-D,
 normalised, Cartesian action is low-dimensional, the same for both arms, and smooth over a chunk, whereas
 14 joint targets are redundant (7-DoF) and arm-specific. The gripper always points down (top-down
 grasps); only yaw is controlled, which is all the task needs. The IK runs on a scratch MjData, warm-started
@@ -67,9 +67,9 @@ Lid hinge: range [0, 1.92] rad, frictionloss 0.02 N m (about 6x the lid's gravit
 
 Task difficulty (`Task`, AirPodsEnv(task=...)): everything above is TASKS["standard"]. TASKS["easy"], the
 task of train.py's CPU preset, widens the pocket clearance to 5 mm per side, doubles the grasp capture radii
-and halves the reset randomisation (case +- 0.01 m, +- 0.12 rad; pods +- 5 mm, +- 0.12 rad). With the small
-CPU policy and budget nothing got past the standard task's 1.5 mm insertions; the easy task keeps all eight
-stages and their contact (pods still enter real pockets), with looser tolerances.
+and halves the reset randomisation (case +- 0.01 m, +- 0.12 rad; pods +- 5 mm, +- 0.12 rad). It exists for the
+small CPU policy and budget (why: docs/experiments.md); it keeps all eight stages and their contact (pods still
+enter real pockets), with looser tolerances.
 
 Stages (privileged detector `detect_stage`, reads sim state only): info["stage"] in 0..8 is the largest k
 whose condition C_k holds:
@@ -169,9 +169,8 @@ OBJECTS = ("case", "pod_R", "pod_L", "lid")
 @dataclass(frozen=True)
 class Task:
     """Task difficulty: the pocket clearance, the grasp capture radius (times GRASP_RADIUS) and the reset
-    randomisation. TASKS["standard"] is the task of the module docstring (and every figure of AIRPODS_NOTES.md);
-    TASKS["easy"] is the variant the CPU training preset of train.py uses (see the README: with a CPU-sized
-    policy and budget, nothing reaches the 1.5 mm insertions of the standard task)."""
+    randomisation. TASKS["standard"] is the task of the module docstring (docs/airpods_env.md); TASKS["easy"] is
+    the variant the CPU training preset of train.py uses (why: docs/experiments.md)."""
     clearance: float = CLEARANCE        # m per side, pocket vs pod
     grasp_radius_scale: float = 1.0
     case_rand_xy: float = CASE_RAND_XY  # m, +- uniform
@@ -266,13 +265,12 @@ def quat_mat(q: np.ndarray) -> np.ndarray:
 def relative_features(obs: np.ndarray) -> np.ndarray:
     """Object-relative features (..., REL_DIM) of state observations (..., OBS_DIM), computed from the
     observation alone with the scene's fixed geometry (the sites of build_mjcf), as robosuite's object
-    observations are.  The observation mode "relative" appends them; issue 9 measured that they lift a plain
-    regressor on the standard task from 38 % to 63 % (600 demonstrations).  Per arm (left, right): the pinch
-    point minus the case grasp site, the lid tab and each pod's grasp site (4 x 3); per pod (R, L): its offset
-    from its seat in the case frame (3) and its yaw relative to the case as sin/cos of twice the angle (2: the
-    pods and pockets are pi-symmetric); the case's position relative to the place pad (3); per arm, the hand's
-    yaw relative to the case and to each pod, sin/cos of twice the angle (3 x 2: the gripper is pi-symmetric).
-    24 + 10 + 3 + 12 = 49 numbers."""
+    observations are.  The observation mode "relative" appends them (what they do for a policy:
+    docs/experiments.md).  Per arm (left, right): the pinch point minus the case grasp site, the lid tab and
+    each pod's grasp site (4 x 3); per pod (R, L): its offset from its seat in the case frame (3) and its yaw
+    relative to the case as sin/cos of twice the angle (2: the pods and pockets are pi-symmetric); the case's
+    position relative to the place pad (3); per arm, the hand's yaw relative to the case and to each pod,
+    sin/cos of twice the angle (3 x 2: the gripper is pi-symmetric).  24 + 10 + 3 + 12 = 49 numbers."""
     o = np.asarray(obs, np.float64)
     if o.shape[-1] != OBS_DIM:
         raise ValueError(f"relative_features expects state observations (..., {OBS_DIM}), got {o.shape}")
@@ -878,9 +876,9 @@ class AirPodsEnv(gymnasium.Env):
         return {"stage": si.stage, "stage_flags": si.flags.copy(), "stage_reached": self._reached.copy(),
                 "max_stage": self._max_stage,
                 "success": bool(si.stage == 8 and not self._unstable), "unstable": bool(self._unstable),
-                "action_clipped": clipped, "held": (self.held(0), self.held(1)), "lid_angle": si.predicates["lid_angle"],
-                "disturbance": self.disturbance, "disturbance_fired": self._disturbed,
-                "disturbance_step": self._disturb_step, "t": self._t}
+                "action_clipped": clipped, "held": (self.held(0), self.held(1)),
+                "lid_angle": si.predicates["lid_angle"], "disturbance": self.disturbance,
+                "disturbance_fired": self._disturbed, "disturbance_step": self._disturb_step, "t": self._t}
 
     # ---------------- disturbances ----------------
     def _maybe_disturb(self, st: StageInfo) -> bool:

@@ -18,9 +18,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from airpods_env import (ACTION_DIM, CASE_FLOOR, CASE_H, DISTURBANCES, DPOS_SCALE, DYAW_SCALE, LID_CLOSED_THRESH,
-                         LID_OPEN_GOAL, LID_OPEN_THRESH, OBS_DIM, PLACE_POS, PROPRIO_DIM, STAGE_NAMES, AirPodsEnv, mat_yaw,
-                         nearest_mod_pi, pod_in_case, pod_seated, rotz, wrap)
+from airpods_env import (
+    ACTION_DIM,
+    CASE_FLOOR,
+    CASE_H,
+    DISTURBANCES,
+    DPOS_SCALE,
+    DYAW_SCALE,
+    LID_CLOSED_THRESH,
+    LID_OPEN_GOAL,
+    LID_OPEN_THRESH,
+    OBS_DIM,
+    PLACE_POS,
+    PROPRIO_DIM,
+    STAGE_NAMES,
+    AirPodsEnv,
+    mat_yaw,
+    nearest_mod_pi,
+    pod_in_case,
+    pod_seated,
+    rotz,
+    wrap,
+)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -330,7 +349,8 @@ def scripted_policy(noise: DemoNoise | None = None):
 
 def disturbance_table(seeds: int = 50, seed0: int = 1000, noise: DemoNoise | None = None) -> str:
     """Recovery of the scripted demonstrator under each disturbance (paper Table tab:q2_disturbance)."""
-    lines = ["| disturbance | fired | success (all stages) | success when fired | mean steps |", "|---|---|---|---|---|"]
+    lines = ["| disturbance | fired | success (all stages) | success when fired | mean steps |",
+             "|---|---|---|---|---|"]
     for dist in (None,) + DISTURBANCES:
         r = evaluate_policy(scripted_policy(noise), seeds, seed0, disturbance=dist)
         sgf = "-" if dist is None else f"{100 * r['success_given_fired']:.0f}%"

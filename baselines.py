@@ -3,14 +3,14 @@
 Every method shares FlowDPG's backbone (the DiT VelocityField, dit.py), chunk horizon H, reward, the twin-critic
 IQL value head (iql.py, trained by train.py's shared critic update after each actor step, exactly as for FlowDPG)
 and offline/online split; only the policy-extraction step below differs (App. hyper: "only their
-policy-extraction objective differs").  Flow time as everywhere (CONVENTIONS.md): noise at t = 0,
+policy-extraction objective differs").  Flow time as everywhere (docs/conventions.md): noise at t = 0,
 x_t = (1 - t) x0 + t x1, u_t = x1 - x0.  Shapes: s (B, S); chunks (B, H, A) in normalised action space; the
 critics take s and the flattened chunk; norms ||.|| are per sample over the whole chunk (flowdpg.sq_norm).
 
   family              method  paper                                   trained by actor_update
   value-conditioning  rabc    RA-BC (Chen et al. 2025, SARM), Eqs 8-9 v_theta: progress-weighted flow matching
                       awr     AWR (Peng et al. 2019), IQL's weights   v_theta: exp(A / beta)-weighted flow matching
-                      recap   RECAP (pi*0.6, 2025)                    v_theta(x, t, [s, I, known]): indicator-conditioned
+                      recap   RECAP (pi*0.6, 2025)                    v_theta(x, t, [s, I, known]) conditioned on I
   auxiliary-module    dsrl    DSRL-NA (Wagenmaker et al. 2025)        noise actor pi_w(s), latent critic Q_w(s, w)
                       pld     PLD (Xiao et al. 2025)                  residual actor delta(s, a_base)
                       rlt     RL token (Xu et al. 2026)               token encoder/decoder and the actor head
@@ -47,14 +47,16 @@ FROZEN_BASE = {"dsrl", "pld", "rlt"}      # these start from the trained BC acto
 @dataclass
 class BaselineConfig:
     # shared
-    hidden: int = 256                # width of the methods' small MLPs (noise actor/critic, residual, token, head); ours
+    hidden: int = 256                # width of the methods' small MLPs (noise actor/critic, residual, token,
+                                     # head); ours
     layers: int = 2                  # their hidden layers; ours
     weight_decay: float = 1e-4       # AdamW weight decay of the methods' own optimisers (Table hyperparams)
     mu_cons: float = 0.0             # Eq. (cons) weight added per sample to the (weighted) flow matching of rabc, awr,
                                      # recap and QAM's BC flow; 0 = the papers' plain flow matching (train.py's BC: 1.0)
     # rabc: RA-BC, Eqs. 8-9 of the SARM paper
     rabc_kappa: Optional[float] = None  # kappa: delta > kappa gets weight 1; None = the running mean of delta
-                                        # (lerobot's "medium selectivity"; the paper's 0.01 was tuned for 30 fps folding)
+                                        # (lerobot's "medium selectivity"; the paper's 0.01 is tuned for 30 fps
+                                        # folding)
     rabc_eps: float = 1e-6           # epsilon of Eq. 8 and of the weight normalisation
     # awr
     awr_beta: float = 1.0 / 3.0      # temperature beta of exp(A / beta) (= IQL's inverse temperature 3)
@@ -103,16 +105,16 @@ def check_method(method):
         raise ValueError(f"unknown baseline {method!r}; expected one of {METHODS}")
 
 
-def check_batch(b, S, H, A, keys=()):
+def check_batch(batch, S, H, A, keys=()):
     """One-line errors for a batch whose s / a / per-sample entries disagree with the actor's shapes."""
-    s, a = b["s"], b["a"]
+    s, a = batch["s"], batch["a"]
     if s.dim() != 2 or s.shape[1] != S:
         raise ValueError(f"batch s must be (B, {S}), got {tuple(s.shape)}")
     if a.shape != (s.shape[0], H, A):
         raise ValueError(f"batch a must be (B, H, A) = ({s.shape[0]}, {H}, {A}), got {tuple(a.shape)}")
     for k in keys:
-        if b[k].shape != (s.shape[0],):
-            raise ValueError(f"batch {k} must be (B,) = ({s.shape[0]},), got {tuple(b[k].shape)}")
+        if batch[k].shape != (s.shape[0],):
+            raise ValueError(f"batch {k} must be (B,) = ({s.shape[0]},), got {tuple(batch[k].shape)}")
 
 
 def opt_params(opt):
@@ -179,18 +181,18 @@ def rabc_weights(delta, mu, sigma, kappa, eps=1e-6):
     return torch.where(delta > kappa, torch.ones_like(delta), torch.where(delta >= 0, soft, torch.zeros_like(delta)))
 
 
-def rabc_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def rabc_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """RA-BC (Chen et al. 2025, SARM, Eqs. 8-9): flow-matching BC with per-sample weights from the SARM progress
     delta r = phi_next - phi over the chunk, normalised to mean 1 over the batch (lerobot's RABCWeights), i.e.
     L = sum_i w_i l_i / sum_i w_i.
     Choices (ours where the paper is terse): mu, sigma are running statistics over all batches seen (the paper
     and lerobot use dataset statistics); kappa defaults to the running mean of r rather than the paper's 0.01,
     tuned for 30 fps folding; plain flow matching (mu_cons = 0); the critic is not used."""
-    delta = (b["phi_next"] - b["phi"]).detach()
+    delta = (batch["phi_next"] - batch["phi"]).detach()
     mu, sigma = rabc_update_stats(extra["stats"], delta, bcfg.rabc_eps)
     kappa = mu if bcfg.rabc_kappa is None else bcfg.rabc_kappa
     w = rabc_weights(delta, mu, sigma, kappa, bcfg.rabc_eps)
-    loss, bc = weighted_fm_loss(actor, b["s"], b["a"], w * len(w) / (w.sum() + bcfg.rabc_eps), bcfg.mu_cons)
+    loss, bc = weighted_fm_loss(actor, batch["s"], batch["a"], w * len(w) / (w.sum() + bcfg.rabc_eps), bcfg.mu_cons)
     gn = step(opt_actor, loss, grad_clip)
     return {"actor/loss": loss.item(), "actor/bc": bc.item(), "actor/grad_norm": gn, "actor/w_mean": w.mean().item(),
             "actor/w_zero_frac": (w == 0).float().mean().item(), "actor/delta_mu": mu, "actor/delta_sigma": sigma,
@@ -202,19 +204,20 @@ def awr_weights(adv, beta, w_max):
     return torch.exp((adv / beta).clamp(max=math.log(w_max)))
 
 
-def awr_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def awr_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """AWR (Peng et al. 2019): the policy step pi <- argmax E_D[log pi(a|s) exp(A(s, a) / beta)] (Alg. 1), in IQL's
     form (Kostrikov et al. 2021, policy extraction: A = Q(s, a) - V(s), weights clipped), with the log-likelihood
     replaced by the flow-matching loss: L = mean_i w_i ||v_theta - u_t||^2, w_i = min(exp(A_i / beta), w_max),
     A = min_i Q_i(s, a) - V(s) from the shared IQL head (no gradient into it).
     Choices: beta = 1/3 and w_max = 100 are IQL's (inverse temperature 3, clip 100); weights are not
     batch-normalised (IQL: mean_i w_i l_i); plain flow matching (mu_cons = 0)."""
-    adv = advantage(head, b["s"], b["a"])
+    adv = advantage(head, batch["s"], batch["a"])
     w = awr_weights(adv, bcfg.awr_beta, bcfg.awr_w_max)
-    loss, bc = weighted_fm_loss(actor, b["s"], b["a"], w, bcfg.mu_cons)
+    loss, bc = weighted_fm_loss(actor, batch["s"], batch["a"], w, bcfg.mu_cons)
     gn = step(opt_actor, loss, grad_clip)
-    return {"actor/loss": loss.item(), "actor/bc": bc.item(), "actor/grad_norm": gn, "actor/adv_mean": adv.mean().item(),
-            "actor/w_mean": w.mean().item(), "actor/w_clip_frac": (w >= bcfg.awr_w_max * (1 - 1e-6)).float().mean().item()}
+    return {"actor/loss": loss.item(), "actor/bc": bc.item(), "actor/grad_norm": gn,
+            "actor/adv_mean": adv.mean().item(), "actor/w_mean": w.mean().item(),
+            "actor/w_clip_frac": (w >= bcfg.awr_w_max * (1 - 1e-6)).float().mean().item()}
 
 
 def make_recap_actor(dit_cfg):
@@ -251,22 +254,24 @@ def recap_velocity(actor, x, t, s, w):
     return (1 - w) * actor(x, t, recap_state(s, zero, zero)) + w * v_good
 
 
-def recap_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def recap_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """RECAP (pi*0.6, Physical Intelligence 2025): advantage-conditioned policy extraction, the objective
     E_D[log pi(a | I, s) + alpha log pi(a | s)] (alpha set here by p_drop) with the binary improvement
-    indicator I = 1[A > eps_adv], here as flow matching of v_theta(x_t, t, [s, I, known]) with I dropped at random (p_drop; dropped = the
-    unconditional model, input [0, 0]); deployment conditions on "good" with CFG, v = v_u + w (v_good - v_u).
+    indicator I = 1[A > eps_adv], here as flow matching of v_theta(x_t, t, [s, I, known]) with I dropped at
+    random (p_drop; dropped = the unconditional model, input [0, 0]); deployment conditions on "good" with CFG,
+    v = v_u + w (v_good - v_u).
     Choices: the indicator is 2 numbers appended to s ([is_good, is_known]) instead of pi*0.6's text token;
     A = min Q - V from the shared IQL head (pi*0.6 uses its own distributional value function and n-step
     returns); eps_adv defaults to the batch 70% quantile (pi*0.6 sets it per task so ~30% is positive);
     p_drop 0.3 and w = 1 are ours; plain flow matching (mu_cons = 0)."""
-    adv = advantage(head, b["s"], b["a"])
+    adv = advantage(head, batch["s"], batch["a"])
     ind, eps = recap_indicator(adv, bcfg.recap_eps_adv, bcfg.recap_pos_frac)
-    s_cond, known = recap_training_state(b["s"], ind, bcfg.recap_p_drop)
-    loss, bc = weighted_fm_loss(actor, s_cond, b["a"], None, bcfg.mu_cons)
+    s_cond, known = recap_training_state(batch["s"], ind, bcfg.recap_p_drop)
+    loss, bc = weighted_fm_loss(actor, s_cond, batch["a"], None, bcfg.mu_cons)
     gn = step(opt_actor, loss, grad_clip)
-    return {"actor/loss": loss.item(), "actor/bc": bc.item(), "actor/grad_norm": gn, "actor/adv_mean": adv.mean().item(),
-            "actor/eps_adv": eps, "actor/good_frac": ind.mean().item(), "actor/known_frac": known.mean().item()}
+    return {"actor/loss": loss.item(), "actor/bc": bc.item(), "actor/grad_norm": gn,
+            "actor/adv_mean": adv.mean().item(), "actor/eps_adv": eps, "actor/good_frac": ind.mean().item(),
+            "actor/known_frac": known.mean().item()}
 
 
 # ============================================================================ auxiliary modules (frozen BC base)
@@ -286,14 +291,14 @@ def dsrl_q_w(extra, s, w):
     return extra["noise_critic"](torch.cat([s, w.flatten(1)], dim=-1)).squeeze(-1)
 
 
-def dsrl_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def dsrl_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """DSRL, noise-aliased form (Wagenmaker et al. 2025, DSRL-NA): RL in the latent-noise space of the frozen flow.
     Q_w(s, w) regresses Q(s, clip(ODE(s, w))) (min of the IQL twins, no gradient through the ODE or the critic);
     the noise actor maximises Q_w(s, pi_w(s)); deployment runs the frozen ODE from x0 = pi_w(s).
     Choices: a deterministic tanh-bounded noise actor (bound 1 std, ours) trained by DPG through Q_w (DSRL uses
-    SAC with entropy tuning); Q_w is fitted on w ~ N(0, I) for half the batch (as DSRL-NA) and on pi_w(s) for the other half
-    (ours, so Q_w is accurate where the actor queries it); one Q_w network, not an ensemble."""
-    s, B = b["s"], b["s"].shape[0]
+    SAC with entropy tuning); Q_w is fitted on w ~ N(0, I) for half the batch (as DSRL-NA) and on pi_w(s) for
+    the other half (ours, so Q_w is accurate where the actor queries it); one Q_w network, not an ensemble."""
+    s, B = batch["s"], batch["s"].shape[0]
     with torch.no_grad():
         w_pi = dsrl_noise(actor, extra, s, bcfg)
         rand_half = (torch.arange(B, device=s.device) < B // 2).view(-1, 1, 1)
@@ -314,15 +319,15 @@ def pld_chunk(extra, s, a_base, bcfg):
     return (a_base + res).clamp(-1.0, 1.0), res
 
 
-def pld_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def pld_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """PLD (Xiao et al. 2025), the residual-RL stage: a lightweight residual actor on top of the frozen flow,
     a = clip(a_base + xi tanh(delta(s, a_base)), -1, 1), a_base = ODE(s, x0) detached, x0 ~ N(0, I); delta is
     trained off-policy to maximise min_i Q_i(s, a) (DPG through the small MLP only) + pld_penalty ||residual||^2.
     Choices: deterministic DPG instead of PLD's SAC residual policy; the residual's last layer starts at zero
     (a = a_base); xi = 0.1 and no penalty by default (ours); the shared IQL critic instead of PLD's own TD
     critic; PLD's later distillation of the residual back into the base (SFT) is not part of this baseline."""
-    s = b["s"]
-    a_base = frozen_chunk(actor, s, torch.randn_like(b["a"]), ode_steps)
+    s = batch["s"]
+    a_base = frozen_chunk(actor, s, torch.randn_like(batch["a"]), ode_steps)
     a, res = pld_chunk(extra, s, a_base, bcfg)
     q = head.q_min(s, a)
     loss = -q.mean() + bcfg.pld_penalty * sq_norm(res).mean()
@@ -346,7 +351,7 @@ def rlt_chunk(extra, z, a_ref):
     return a_ref + delta, delta
 
 
-def rlt_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def rlt_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """RLT (Xu et al. 2026, RL token): the frozen BC policy exposes a compact token z = enc(e(s)), trained with
     a decoder to reconstruct the reference chunk a_ref = ODE(s, x0) (loss ||dec(z) - a_ref||^2); a small actor
     head reads (z, a_ref) and outputs a = a_ref + delta, trained with -Q(s, a) + beta ||a - a_ref||^2 (anchored).
@@ -355,8 +360,8 @@ def rlt_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
     head's last layer starts at zero (a = a_ref); the chunk is not clipped (the env clips); the shared IQL
     critic (min of twins) instead of RLT's own critic on z; beta = 0.1 and z of size 32 are ours; no
     reference-action dropout."""
-    s = b["s"]
-    a_ref = frozen_chunk(actor, s, torch.randn_like(b["a"]), ode_steps)
+    s = batch["s"]
+    a_ref = frozen_chunk(actor, s, torch.randn_like(batch["a"]), ode_steps)
     z = rlt_token(actor, extra, s)
     rec = sq_norm(extra["decoder"](z).view_as(a_ref) - a_ref).mean()
     gn_tok = step(extra["opt_token"], bcfg.rlt_rec_weight * rec, grad_clip)
@@ -405,7 +410,7 @@ def qam_trajectory(actor, base, q_fn, s, x0, T, inv_temp, clip_adj=True, generat
     return xs, vbs, lams, x
 
 
-def qam_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
+def qam_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
     """QAM (Li et al. 2026, Q-learning with adjoint matching): the critic gradient becomes step-wise supervision
     of v_theta.  Along a no-grad memoryless-SDE trajectory of the current flow (qam_trajectory) the lean adjoint
     lambda_i is propagated back from inv_temp grad_a Q at the end; the adjoint-matching loss
@@ -417,16 +422,16 @@ def qam_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
     non-residual; grad of the target twin minimum at clip(x_1) (QAM's defaults); inv_temp 0.3 (QAM's default,
     not retuned to this reward's scale); steps averaged rather than summed (a 1/T rescaling); one gradient per
     step accumulated (memory O(B), same gradient as one batched pass); no best-of-n or FQL/edit heads."""
-    s, T, h = b["s"], ode_steps, 1.0 / ode_steps
-    base, m = extra["base"], {}
+    s, T, h = batch["s"], ode_steps, 1.0 / ode_steps
+    base, metrics = extra["base"], {}
     if "bc" in extra:                                             # QAM's slow BC flow; its EMA is the base
-        loss_bc, bc = weighted_fm_loss(extra["bc"], s, b["a"], None, bcfg.mu_cons)
-        m["actor/bc"], m["actor/bc_grad_norm"] = bc.item(), step(extra["opt_bc"], loss_bc, grad_clip)
+        loss_bc, bc = weighted_fm_loss(extra["bc"], s, batch["a"], None, bcfg.mu_cons)
+        metrics["actor/bc"], metrics["actor/bc_grad_norm"] = bc.item(), step(extra["opt_bc"], loss_bc, grad_clip)
         ema_update(base, extra["bc"], bcfg.qam_base_ema)
 
     def q_fn(s_, a):
         return head.q_min(s_, a, target=bcfg.qam_target_critic)
-    xs, vbs, lams, x1 = qam_trajectory(actor, base, q_fn, s, torch.randn_like(b["a"]), T, bcfg.qam_inv_temp,
+    xs, vbs, lams, x1 = qam_trajectory(actor, base, q_fn, s, torch.randn_like(batch["a"]), T, bcfg.qam_inv_temp,
                                        bcfg.qam_clip_adj)
     params = opt_params(opt_actor)
     grads, total = [torch.zeros_like(p) for p in params], 0.0
@@ -441,9 +446,9 @@ def qam_update(actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip):
     gn = apply_grads(opt_actor, params, grads, grad_clip)
     with torch.no_grad():
         q = q_fn(s, x1.clamp(-1.0, 1.0))
-    m.update({"actor/loss": total, "actor/grad_norm": gn, "actor/q_policy": q.mean().item(),
-              "actor/adj_norm": sq_norm(lams[-1]).sqrt().mean().item()})
-    return m
+    metrics.update({"actor/loss": total, "actor/grad_norm": gn, "actor/q_policy": q.mean().item(),
+                    "actor/adj_norm": sq_norm(lams[-1]).sqrt().mean().item()})
+    return metrics
 
 
 UPDATES = {"rabc": rabc_update, "awr": awr_update, "recap": recap_update, "dsrl": dsrl_update, "pld": pld_update,
@@ -460,7 +465,8 @@ def make_extra(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu")
     if (cfg.state_dim, cfg.horizon, cfg.action_dim) != (S, horizon, act_dim):
         raise ValueError(f"{method}: actor has (state_dim, horizon, action_dim) = ({cfg.state_dim}, {cfg.horizon}, "
                          f"{cfg.action_dim}), expected ({S}, {horizon}, {act_dim})"
-                         + (" (recap's actor reads [s, is_good, is_known]: use make_recap_actor)" if method == "recap" else ""))
+                         + (" (recap's actor reads [s, is_good, is_known]: use make_recap_actor)"
+                            if method == "recap" else ""))
     C, hid, lay = horizon * act_dim, bcfg.hidden, bcfg.layers
 
     def opt(*mods):
@@ -488,18 +494,18 @@ def make_extra(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu")
     return extra
 
 
-def actor_update(method, actor, opt_actor, extra, head, b, bcfg, k, ode_steps, grad_clip):
-    """One actor-side step of `method` on batch b (the caller then runs the shared IQL critic update).
-    b: s (B, S), a (B, H, A), r, s_next, done, phi, phi_next (B,).  Frozen-base methods leave actor and
+def actor_update(method, actor, opt_actor, extra, head, batch, bcfg, k, ode_steps, grad_clip):
+    """One actor-side step of `method` on the mini-batch (the caller then runs the shared IQL critic update).
+    batch: s (B, S), a (B, H, A), r, s_next, done, phi, phi_next (B,).  Frozen-base methods leave actor and
     opt_actor untouched; no method steps or differentiates the critic head.  k (the learner step) is unused by
     these methods.  Returns float metrics prefixed "actor/"."""
     check_method(method)
     cfg = actor.cfg
-    check_batch(b, cfg.state_dim - (2 if method == "recap" else 0), cfg.horizon, cfg.action_dim,
+    check_batch(batch, cfg.state_dim - (2 if method == "recap" else 0), cfg.horizon, cfg.action_dim,
                 ("phi", "phi_next") if method == "rabc" else ())
     if ode_steps <= 0:
         raise ValueError(f"ode_steps must be positive, got {ode_steps}")
-    return UPDATES[method](actor, opt_actor, extra, head, b, bcfg, ode_steps, grad_clip)
+    return UPDATES[method](actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
 
 
 @torch.no_grad()

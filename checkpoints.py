@@ -17,7 +17,8 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from baselines import METHODS as BASELINES, extra_state_dict, load_extra_state
+from baselines import METHODS as BASELINES
+from baselines import extra_state_dict, load_extra_state
 from config import Config, iql_cfg
 from data import Normalizer
 from dit import DiTConfig, VelocityField
@@ -52,26 +53,30 @@ def rng_state():
 
 def set_rng_state(st):
     n = st["numpy"]
-    torch.set_rng_state(st["torch"]); random.setstate(st["python"])
+    torch.set_rng_state(st["torch"])
+    random.setstate(st["python"])
     np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
 
 
-def save_ckpt(path, ag, phase, k, extra):
-    state = {"phase": phase, "step": k, "actor": ag.actor.state_dict(), "head": ag.head.state_dict(),
-             "opt_actor": ag.opt_actor.state_dict(), "opt_critic": ag.opt_critic.state_dict(), "rng": rng_state(),
-             "ema": None if ag.ema is None else ag.ema.state_dict(), "agent_extra": extra_state_dict(ag.extra), **extra}
+def save_ckpt(path, agent, phase, k, extra):
+    state = {"phase": phase, "step": k, "actor": agent.actor.state_dict(), "head": agent.head.state_dict(),
+             "opt_actor": agent.opt_actor.state_dict(), "opt_critic": agent.opt_critic.state_dict(),
+             "rng": rng_state(), "ema": None if agent.ema is None else agent.ema.state_dict(),
+             "agent_extra": extra_state_dict(agent.extra), **extra}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)                   # atomic: a kill mid-save keeps the previous checkpoint
 
 
-def load_ckpt(path, ag):
+def load_ckpt(path, agent):
     try:
-        st = safe_load(path, "checkpoint", map_location=ag.actor.pos_embed.device)
-        ag.actor.load_state_dict(st["actor"]); ag.head.load_state_dict(st["head"])
-        ag.opt_actor.load_state_dict(st["opt_actor"]); ag.opt_critic.load_state_dict(st["opt_critic"])
-        if ag.ema is not None:
-            ag.ema.load_state_dict(st["ema"])
-        load_extra_state(ag.extra, st["agent_extra"])
+        st = safe_load(path, "checkpoint", map_location=agent.actor.pos_embed.device)
+        agent.actor.load_state_dict(st["actor"])
+        agent.head.load_state_dict(st["head"])
+        agent.opt_actor.load_state_dict(st["opt_actor"])
+        agent.opt_critic.load_state_dict(st["opt_critic"])
+        if agent.ema is not None:
+            agent.ema.load_state_dict(st["ema"])
+        load_extra_state(agent.extra, st["agent_extra"])
         set_rng_state(st["rng"])
     except (ValueError, KeyError, RuntimeError) as e:
         raise ValueError(f"{str(e).splitlines()[0] if str(e) else type(e).__name__}; delete {path} to restart that "
@@ -83,7 +88,8 @@ def refuse_to_overwrite(run, resume):
     """A folder that holds a run (its metrics.jsonl) is only written into with resume: ValueError otherwise.
     open_run_dir checks it, and tables.py for every run of a table before the first starts."""
     if not resume and os.path.exists(os.path.join(run, "metrics.jsonl")):
-        raise ValueError(f"run folder {run} already holds a run; pass --resume to continue it or --run-dir to start anew")
+        raise ValueError(f"run folder {run} already holds a run; pass --resume to continue it or --run-dir to start "
+                         "anew")
 
 
 def open_run_dir(run, cfg, defaults, resume):
@@ -110,25 +116,26 @@ class Logger:
     def __init__(self, path):
         self.path = path
 
-    def log(self, phase, k, m):
+    def log(self, phase, k, metrics):
         if self.path is None:
             return
         with open(self.path, "a") as f:
-            f.write(json.dumps({"phase": phase, "step": k, **m}) + "\n")
+            f.write(json.dumps({"phase": phase, "step": k, **metrics}) + "\n")
 
     def truncate(self, phase, k):
         """On resume, drop lines of this phase logged after its checkpoint (they will be logged again)."""
         if self.path is None or not os.path.exists(self.path):
             return
-        keep = [l for l in open(self.path) if l.strip() and not (json.loads(l)["phase"] == phase and json.loads(l)["step"] > k)]
+        keep = [l for l in open(self.path)
+                if l.strip() and not (json.loads(l)["phase"] == phase and json.loads(l)["step"] > k)]
         open(self.path, "w").writelines(keep)
 
 
-def save_policy(path, ag, norm, cfg, eval_results):
+def save_policy(path, agent, norm, cfg, eval_results):
     """policy_<phase>.pt: what --eval-only and --disturbance-table need (see load_policy).  The actor saved is
-    the deployed one, ag.policy (the EMA of the weights where there is one)."""
-    torch.save({"actor": ag.policy.state_dict(), "head": ag.head.state_dict(), "method": ag.method,
-                "extra": extra_state_dict(ag.extra),
+    the deployed one, agent.policy (the EMA of the weights where there is one)."""
+    torch.save({"actor": agent.policy.state_dict(), "head": agent.head.state_dict(), "method": agent.method,
+                "extra": extra_state_dict(agent.extra),
                 "normalizer": {k: torch.from_numpy(np.asarray(v)) for k, v in dataclasses.asdict(norm).items()},
                 "config": dataclasses.asdict(cfg), "eval": {k: float(v) for k, v in eval_results.items()}},
                path + ".tmp")

@@ -157,7 +157,7 @@ class Config:
         if self.execute > self.horizon:
             raise ValueError(f"--execute {self.execute} is longer than the chunk (horizon {self.horizon})")
         if self.env == "airpods":
-            import airpods_env                              # MuJoCo: only the AirPods task needs it
+            import airpods_env  # MuJoCo: only the AirPods task needs it
             if self.task not in airpods_env.TASKS:
                 raise ValueError(f"--task must be one of {', '.join(airpods_env.TASKS)}; got {self.task!r}")
             return self
@@ -186,7 +186,7 @@ PRESETS = {
                     ema_decay=0.999, x0_zero=True, alpha=0.01, lambda_max=0.2),
 }
 # the comparison tables on the toy (tables.py): the toy's with T = 4, batch 64 and about half the steps, so that
-# the three tables over five seeds fit in an hour on two cores (tools/bench_tables.py gives the cost)
+# the three tables over several seeds fit a two-core CPU (the cost: tools/bench_tables.py, docs/experiments.md)
 PRESETS["toy-table"] = dict(PRESETS["toy"], ode_steps=4, batch_size=64, n_off=800, n_on=400, n_warmup=200, n_sync=200,
                             rollout_every=25)
 
@@ -278,12 +278,12 @@ def one_line_parser(prog, description):
     return p
 
 
-def config_from(a):
+def config_from(args):
     """The Config of parsed flags: defaults, then the preset (--preset, or the env's), then the set flags."""
-    env = a.env or Config.env
-    cfg = dataclasses.replace(Config(env=env), **PRESETS[a.preset or env])
-    return dataclasses.replace(cfg, **{f.name: getattr(a, f.name) for f in fields(Config)
-                                       if getattr(a, f.name) is not None})
+    env = args.env or Config.env
+    cfg = dataclasses.replace(Config(env=env), **PRESETS[args.preset or env])
+    return dataclasses.replace(cfg, **{f.name: getattr(args, f.name) for f in fields(Config)
+                                       if getattr(args, f.name) is not None})
 
 
 def parse_args(argv=None):
@@ -293,8 +293,8 @@ def parse_args(argv=None):
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds, one after the other, and "
                    "their mean +- std")
     add_config_flags(p)
-    a = p.parse_args(argv)
+    args = p.parse_args(argv)
     try:
-        return config_from(a).validate(), a
+        return config_from(args).validate(), args
     except ValueError as e:
         p.error(str(e))

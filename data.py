@@ -1,7 +1,7 @@
 """Data for Algorithm 1 (alg:main): the env specs the trainer sees, the normaliser, chunking into
 (o_t, a_{t:t+H}, o_{t+H}) transitions, reward labelling with Eq. (chunkreward), and the replay buffers.
 
-Shapes (CONVENTIONS.md): a buffer is a dict of tensors s (N, O) and s_next (N, O), normalised observations;
+Shapes (docs/conventions.md): a buffer is a dict of tensors s (N, O) and s_next (N, O), normalised observations;
 a (N, H, A), normalised action chunks in [-1, 1]; r (N,), Eq. (chunkreward); done (N,) floats; phi, phi_next
 (N,), the progress at o_t and o_{t+H} that r was computed from.
 """
@@ -46,8 +46,10 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     obs_mode "relative" does (the file itself always holds the 48-D states).  disturbed > 0 (`--demo-disturbed`):
     that many more episodes (seeds n ..), each under one disturbance family in turn, which the demonstrator
     recovers from (airpods_demos.generate_dataset), so that D_off shows recoveries."""
-    import airpods_env                      # MuJoCo is imported by the AirPods task alone, first airpods_env,
-    import airpods_demos                    # which sets MUJOCO_GL=egl for offscreen rendering
+    # MuJoCo is imported by the AirPods task alone; airpods_demos imports airpods_env first, which sets
+    # MUJOCO_GL=egl for offscreen rendering
+    import airpods_demos
+    import airpods_env
     name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
         ("" if noise == 1.0 else f"_noise{noise:g}") + (f"_dist{disturbed}" if disturbed else "")
     path = os.path.join(data_dir, name + ".npz")
@@ -68,22 +70,22 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     if d["meta"].get("noise", want_json) != want_json:
         raise ValueError(f"{path} was generated with another demonstrator noise ({d['meta']['noise']}); delete it "
                          f"or pass another --data-dir")
-    eps = []
+    episodes = []
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
         stage = np.concatenate([d["stages"][idx], d["next_stages"][idx[-1:]]]).astype(np.int64)
         o = np.concatenate([d["obs"][idx], d["obs"][idx[-1:]]])
         if obs == "relative":
             o = np.concatenate([o, airpods_env.relative_features(o)], 1)
-        eps.append({"obs": o, "actions": d["actions"][idx],
-                    "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
-                    "success": bool(d["episode_success"][e])})
-    return eps
+        episodes.append({"obs": o, "actions": d["actions"][idx],
+                         "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
+                         "success": bool(d["episode_success"][e])})
+    return episodes
 
 
 def airpods_spec(task, obs="state", max_steps=0):
-    import airpods_env as A                 # first: it sets MUJOCO_GL before MuJoCo is imported
-    import airpods_demos
+    import airpods_demos  # it imports airpods_env first, which sets MUJOCO_GL before MuJoCo is imported
+    import airpods_env as A
     if obs not in ("state", "relative"):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
     limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)
@@ -103,7 +105,8 @@ def toy_spec(task, obs="state", max_steps=0):
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
     if obs != "state":
         raise ValueError(f"the toy has one observation; --obs {obs} is for --env airpods")
-    return dict(make=toy_env.ToyEnv, demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: toy_demos(n, seed, noise, disturbed),
+    return dict(make=toy_env.ToyEnv,
+                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: toy_demos(n, seed, noise, disturbed),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)
 
 
@@ -133,7 +136,7 @@ class Normalizer:
     stays level, so its quaternion's std is ~4e-4) would otherwise turn a small tilt at deployment into a
     z-score of 100 and push the policy far out of its training distribution.  clip > 0 also clips every
     z-score to [-clip, clip] (`--obs-clip`; 0: off): the floor alone still gives z-scores up to ~90 when a pod
-    tilts, which the demonstrations never show (issue 9, `online_data_check.py`)."""
+    tilts, which the demonstrations never show (`tools/online_data_check.py` counts them; docs/experiments.md)."""
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_low: np.ndarray
@@ -174,11 +177,16 @@ def chunk_episodes(episodes, H, time_in_obs=True):
         for t in range(L):
             idx = np.minimum(np.arange(t, t + H), L - 1)
             tn, done = min(t + H, L), t + H >= L
-            out["obs"].append(e["obs"][t]); out["actions"].append(e["actions"][idx]); out["next_obs"].append(e["obs"][tn])
+            out["obs"].append(e["obs"][t])
+            out["actions"].append(e["actions"][idx])
+            out["next_obs"].append(e["obs"][tn])
             out["done"].append(done and (e["success"] or time_in_obs))
-            out["success"].append(done and e["success"]); out["failed"].append(done and not e["success"])
-            out["z"].append(e["stage"][t]); out["z_next"].append(e["stage"][tn])
-            out["phi"].append(e["progress"][t]); out["phi_next"].append(e["progress"][tn])
+            out["success"].append(done and e["success"])
+            out["failed"].append(done and not e["success"])
+            out["z"].append(e["stage"][t])
+            out["z_next"].append(e["stage"][tn])
+            out["phi"].append(e["progress"][t])
+            out["phi_next"].append(e["progress"][tn])
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -202,8 +210,9 @@ def to_tensors(chunks, labels, norm, device):
             "phi_next": f(labels["phi_next"])}
 
 
-def cat_buffers(a, b):
-    return b if a is None else {k: torch.cat([a[k], b[k]]) for k in a}
+def cat_buffers(buf, more):
+    """buf with more's rows appended (more itself where buf is None)."""
+    return more if buf is None else {k: torch.cat([buf[k], more[k]]) for k in buf}
 
 
 def sample(buf, n, gen):
@@ -211,18 +220,18 @@ def sample(buf, n, gen):
     return {k: v[idx] for k, v in buf.items()}
 
 
-def add_episodes(on_buf, eps, H, spec, sarm, rcfg, norm, oracle, device, phase):
+def add_episodes(on_buf, episodes, H, spec, sarm, rcfg, norm, oracle, device, phase):
     """D_on <- D_on + the chunks of new rollouts, rewards labelled by SARM (Algorithm alg:main, online phase).
     Unstable simulations are reported and discarded.  Returns the buffer and SARM's stage accuracy on these
     episodes against the env's privileged stage ({"sarm/don_stage_acc": ...}; {} if none was kept)."""
-    bad = [i for i, e in enumerate(eps) if e["unstable"]]
+    bad = [i for i, e in enumerate(episodes) if e["unstable"]]
     if bad:
-        print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s) of {len(eps)}")
-        eps = [e for e in eps if not e["unstable"]]
-    if not eps:
+        print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s) of {len(episodes)}")
+        episodes = [e for e in episodes if not e["unstable"]]
+    if not episodes:
         return on_buf, {}
-    z_hat, _ = sarm.predict(torch.as_tensor(np.concatenate([e["obs"] for e in eps]), dtype=torch.float32))
-    acc = float((z_hat.numpy() == np.concatenate([e["stage"] for e in eps])).mean())
-    ch = chunk_episodes(eps, H, spec["time_in_obs"])
+    z_hat, _ = sarm.predict(torch.as_tensor(np.concatenate([e["obs"] for e in episodes]), dtype=torch.float32))
+    acc = float((z_hat.numpy() == np.concatenate([e["stage"] for e in episodes])).mean())
+    ch = chunk_episodes(episodes, H, spec["time_in_obs"])
     return cat_buffers(on_buf, to_tensors(ch, label_rewards(ch, sarm, rcfg, oracle), norm, device)), \
         {"sarm/don_stage_acc": acc}

@@ -3,8 +3,8 @@
     torchrun --standalone --nproc_per_node 2 train.py --env toy                       # 2 CPU ranks (gloo)
     torchrun --standalone --nproc_per_node 8 train.py --env airpods --preset paper --device cuda   # 8 GPUs (NCCL)
 
-What each rank does (a plain `python train.py` is world size 1: nothing here is active and the run is the
-same as before this module existed):
+What each rank does (a plain `python train.py` is world size 1: nothing here is active and the run is that
+of a single process):
 - PyTorch's DistributedDataParallel wraps the actor v_theta and the critics (the value head's Eqs. (vloss)
   and (qloss) as one module, iql.CriticObjective), so each backward averages the gradients over the ranks;
   the adjoint-DPG gradient, which is computed by torch.autograd.grad outside DDP's hooks, is averaged with

@@ -1,6 +1,6 @@
 """Velocity field v_theta(x_t, t, s): a Diffusion Transformer over the H-step action chunk (Sec. 3, App. B.1).
 
-Flow-time convention (CONVENTIONS.md): NOISE AT t = 0.  x0 ~ N(0, I) at t = 0, data x1 at t = 1,
+Flow-time convention (docs/conventions.md): NOISE AT t = 0.  x0 ~ N(0, I) at t = 0, data x1 at t = 1,
 x_t = (1 - t) x0 + t x1, target velocity u_t = x1 - x0.  Several public codebases (and some diffusion
 papers) put noise at t = 1; we do not.
 
@@ -121,7 +121,8 @@ class VelocityField(nn.Module):
 
     def forward(self, x_t, t, s):
         B = x_t.shape[0]
-        if tuple(x_t.shape[1:]) != (self.cfg.horizon, self.cfg.action_dim) or t.shape != (B,) or s.shape != (B, self.cfg.state_dim):
+        if (tuple(x_t.shape[1:]) != (self.cfg.horizon, self.cfg.action_dim) or t.shape != (B,)
+                or s.shape != (B, self.cfg.state_dim)):
             raise ValueError(f"v_theta expects x_t (B, {self.cfg.horizon}, {self.cfg.action_dim}), t (B,), "
                              f"s (B, {self.cfg.state_dim}); got {tuple(x_t.shape)}, {tuple(t.shape)}, {tuple(s.shape)}")
         c = self.t_embed(t) + self.s_embed(s)

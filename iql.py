@@ -29,7 +29,7 @@ class IQLConfig:
     rho: float = 0.005      # EMA rate of the target critics
     hidden: int = 512       # MLP width
     layers: int = 3         # MLP hidden layers
-    layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm, issue 9)
+    layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm)
     dropout: float = 0.0      # Dropout after each hidden Linear of the critics (not in the paper; --critic-dropout)
 
 

@@ -39,8 +39,9 @@ def plot_curves(metrics_path, out):
         for phase in phases:
             pts = [(r["step"], r[key]) for r in rows if r["phase"] == phase and key in r]
             if phase.endswith("online"):
-                pts = [(s + next((r["step"] for r in rows[::-1] if r["phase"] == phase.replace("online", "offline")), 0), y)
-                       for s, y in pts]
+                offline = phase.replace("online", "offline")
+                offline_end = next((r["step"] for r in rows[::-1] if r["phase"] == offline), 0)
+                pts = [(s + offline_end, y) for s, y in pts]
             if pts:
                 ax.plot(*zip(*pts), label=phase, lw=1, color=colors[phase])
         ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||", "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
@@ -73,18 +74,21 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
     n = len(results)
     fig, axes = plt.subplots(2, n, figsize=(5 * n, 10), squeeze=False)
     bx, by = toy_env.BLOCK_HALF
-    for col, (name, eps) in enumerate(results.items()):
+    for col, (name, episodes) in enumerate(results.items()):
         for row in (0, 1):
             ax = axes[row, col]
             im = ax.contourf(X, Y, V, levels=30, cmap="viridis")
             ax.add_patch(plt.Rectangle((-bx, -by), 2 * bx, 2 * by, color="k"))
             ax.add_patch(plt.Circle(toy_env.GOAL, toy_env.GOAL_RADIUS, fill=False, color="w", lw=2))
-            ax.set_xlim(-1, 1); ax.set_ylim(-1, 1); ax.set_aspect("equal")
-        for e in eps[:30]:
+            ax.set_xlim(-1, 1)
+            ax.set_ylim(-1, 1)
+            ax.set_aspect("equal")
+        for e in episodes[:30]:
             p = e["obs"][:, :2]
             axes[0, col].plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red", lw=0.8, alpha=0.8)
             axes[0, col].plot(*e["obs"][0, 2:4], "y*", ms=6)
-        axes[0, col].set_title(f"{name}\nrollouts, success {np.mean([e['success'] for e in eps]):.0%}", fontsize=10)
+        axes[0, col].set_title(f"{name}\nrollouts, success {np.mean([e['success'] for e in episodes]):.0%}",
+                               fontsize=10)
         chunks = policies[name](np.repeat(probe, 16, axis=0))                   # (6 * 16, H, 2) raw actions
         for k, c in enumerate(chunks):
             o = probe[k // 16]
@@ -101,8 +105,8 @@ def plot_stage_coverage(rollouts, stage_names, out):
     """Cumulative stage coverage (as Fig. q4_stage_coverage): share of evaluation episodes reaching each stage."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(1.2 * len(stage_names) + 3, 3.5))
-    for name, eps in rollouts.items():
-        cov = 100 * np.array([e["flags"] for e in eps], float).mean(0)
+    for name, episodes in rollouts.items():
+        cov = 100 * np.array([e["flags"] for e in episodes], float).mean(0)
         ax.plot(range(len(stage_names)), cov, "o-", label=name)
     ax.set_xticks(range(len(stage_names)), [n.replace("_", " ") for n in stage_names], fontsize=8)
     ax.set_ylabel("episodes reaching stage (%)")
@@ -131,11 +135,14 @@ def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
     a1b = a1.twinx()
     a1b.step(range(L), z.numpy(), where="post", color="tab:olive", label="stage z(o_t)")
     a1b.plot(range(L + 1), ep["stage"], ":", color="k", lw=0.8, label="true stage")
-    a1.set_ylabel("progress"); a1b.set_ylabel("stage")
-    a1.legend(loc="upper left", fontsize=8); a1b.legend(loc="lower right", fontsize=8)
+    a1.set_ylabel("progress")
+    a1b.set_ylabel("stage")
+    a1.legend(loc="upper left", fontsize=8)
+    a1b.legend(loc="lower right", fontsize=8)
     a2.plot(v, label="V_psi(s_t)")
     a2.plot(q, label="min_i Q_phi_i(s_t, a_t)")
-    a2.set_xlabel("env step"); a2.legend(fontsize=8)
+    a2.set_xlabel("env step")
+    a2.legend(fontsize=8)
     a1.set_title(f"{name}: one evaluation rollout (success {ep['success']})", fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
@@ -159,9 +166,9 @@ def write_run_plots(run, cfg, spec, rollouts, policies, agents, sarm, norm):
     if "media" in spec:                             # the last policy's best evaluation rollout, as a GIF
         ep = max(rollouts[last], key=lambda e: (e["success"], int(e["flags"].sum()), -len(e["actions"])))
         t0 = time.time()
-        m = spec["media"](ep, os.path.join(run, "policy_rollout.gif"), last)
-        print(f"[media] {m['gif']} ({m['frames']} frames, seed {ep['seed']}, {int(ep['flags'].sum())} stages "
-              f"reached) and {m['sheet']}, {time.time() - t0:.0f} s")
+        media = spec["media"](ep, os.path.join(run, "policy_rollout.gif"), last)
+        print(f"[media] {media['gif']} ({media['frames']} frames, seed {ep['seed']}, {int(ep['flags'].sum())} stages "
+              f"reached) and {media['sheet']}, {time.time() - t0:.0f} s")
 
 
 # ============================================================================ tables
@@ -234,7 +241,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]
         names = list(next(iter(dist[0].values())))
-        from airpods_env import DISTURBANCE_LABELS      # only AirPods runs have disturbance tables
+        from airpods_env import DISTURBANCE_LABELS  # only AirPods runs have disturbance tables
         drows = [q2_row(DISTURBANCE_LABELS[fam],
                         {k: tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names})
                  for fam in dist[0]]
@@ -247,7 +254,8 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
         w = csv.writer(f)
         w.writerow(["seed"] + head)
         w.writerows([[sd, name] + [r[name][c] for c in cols] for sd, r in zip(seeds, all_results) for name in r])
-    json.dump({"seeds": list(seeds), "results": all_results}, open(os.path.join(out_dir, f"{stem}.json"), "w"), indent=2)
+    json.dump({"seeds": list(seeds), "results": all_results}, open(os.path.join(out_dir, f"{stem}.json"), "w"),
+              indent=2)
     return text
 
 
@@ -291,7 +299,8 @@ def summarize_runs(seed_groups, out_dir):
                     continue
                 if name in merged:
                     base = origin[name]
-                    diff = [f"{k}={cfg.get(k)}" for k in sorted(cfg) if k not in SAME_RUN_KEYS and cfg.get(k) != base.get(k)]
+                    diff = [f"{k}={cfg.get(k)}" for k in sorted(cfg)
+                            if k not in SAME_RUN_KEYS and cfg.get(k) != base.get(k)]
                     name = f"{name} [{', '.join(diff) or os.path.basename(os.path.normpath(d))}]"
                 merged[name], origin[name] = r, cfg
         if per_seed and list(merged) != list(per_seed[0]):
@@ -317,7 +326,7 @@ def write_disturbance_table(out, seed, n, run):
     """Table q2_disturbance from out = {family: {policy: eval results}} (rollouts.disturbance_table):
     printed, and saved as disturbance.{md,csv,json} in run."""
     names = list(next(iter(out.values())))
-    from airpods_env import DISTURBANCE_LABELS          # only AirPods runs have disturbance tables
+    from airpods_env import DISTURBANCE_LABELS  # only AirPods runs have disturbance tables
     rows = [q2_row(DISTURBANCE_LABELS[fam], {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
             + [" / ".join(f"{res[k].get('n_stage_recovered', '-')}/{res[k]['n_fired']}" for k in names)]
             + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)] for fam, res in out.items()]

@@ -52,14 +52,15 @@ def rollout(spec, policy, seeds):
     """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop); the
     stored actions are the executed ones, clipped to the env's action box."""
     envs = [spec["make"]() for _ in seeds]
-    eps = []
+    episodes = []
     for env, sd in zip(envs, seeds):
         o, info = env.reset(seed=int(sd))
-        eps.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
-                    "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False, "seed": int(sd)})
+        episodes.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
+                         "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False,
+                         "seed": int(sd)})
     active = list(range(len(envs)))
     while active:
-        chunks = policy(np.stack([eps[i]["obs"][-1] for i in active]))
+        chunks = policy(np.stack([episodes[i]["obs"][-1] for i in active]))
         still = []
         for j, i in enumerate(active):
             space = getattr(envs[i], "action_space", None)
@@ -67,9 +68,13 @@ def rollout(spec, policy, seeds):
                 if space is not None:               # store what is executed: both envs clip to their box
                     a = np.clip(a, space.low, space.high)
                 o, r, term, trunc, info = envs[i].step(a)
-                e = eps[i]
-                e["obs"].append(o); e["actions"].append(a); e["stage"].append(info["stage"])
-                e["progress"].append(progress_of(info, spec)); e["return"] += r; e["flags"] = reached_of(info)
+                e = episodes[i]
+                e["obs"].append(o)
+                e["actions"].append(a)
+                e["stage"].append(info["stage"])
+                e["progress"].append(progress_of(info, spec))
+                e["return"] += r
+                e["flags"] = reached_of(info)
                 if term or trunc:
                     e["success"], e["unstable"] = info["success"], bool(info.get("unstable", False))
                     e["disturbed"] = bool(info.get("disturbance_fired", False))
@@ -78,10 +83,10 @@ def rollout(spec, policy, seeds):
             else:
                 still.append(i)
         active = still
-    for e in eps:
+    for e in episodes:
         for k in ("obs", "actions", "stage", "progress"):
             e[k] = np.asarray(e[k], np.float32 if k in ("obs", "actions", "progress") else np.int64)
-    return eps
+    return episodes
 
 
 def stage_recovered(e):
@@ -98,17 +103,17 @@ def evaluate(spec, policy, n, seed):
     over stages), Overall (end-to-end success), and the mean env return, over n fresh seeded episodes.
     Under a disturbance also: recovery (success among the episodes in which it fired) and the stage-level
     recovery of `stage_recovered`."""
-    eps = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)])
-    flags = np.array([e["flags"] for e in eps], float)
+    episodes = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)])
+    flags = np.array([e["flags"] for e in episodes], float)
     res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
-    res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in eps])),
-                "return": float(np.mean([e["return"] for e in eps]))})
-    fired = [e for e in eps if e.get("disturbed")]
+    res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in episodes])),
+                "return": float(np.mean([e["return"] for e in episodes]))})
+    fired = [e for e in episodes if e.get("disturbed")]
     if fired:                                   # disturbance runs: recovery = success among disturbed episodes
         ok, back = [e["success"] for e in fired], [stage_recovered(e) for e in fired]
-        res.update({"disturbance_fired": len(fired) / len(eps), "recovery": float(np.mean(ok)),
+        res.update({"disturbance_fired": len(fired) / len(episodes), "recovery": float(np.mean(ok)),
                     "n_fired": len(fired), "n_recovered": int(sum(ok)), "n_stage_recovered": int(sum(back))})
-    return res, eps
+    return res, episodes
 
 
 def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
@@ -152,14 +157,16 @@ def disturbance_table(spec, actors, norm, cfg, n, run):
     actors ({"Offline": actor, "+Online": actor}); recovery = end-to-end success among the trials in which
     the disturbance fired (a policy that never reaches the trigger stage is never disturbed).  Writes
     disturbance.{md,csv,json} in run (reports.write_disturbance_table) and returns {family: {policy: results}}."""
-    from airpods_env import DISTURBANCES                # only AirPods has disturbance families
+    from airpods_env import DISTURBANCES  # only AirPods has disturbance families
     out, t0 = {}, time.time()
     for fam in DISTURBANCES:
         dspec = dict(spec, make=lambda fam=fam: spec["make_disturbed"](fam))
         out[fam] = {}
         for name, actor in actors.items():
-            res, _ = evaluate(dspec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed)), n, cfg.seed)
-            out[fam][name] = {"n_fired": 0, "n_recovered": 0, "n_stage_recovered": 0, "recovery": float("nan"), **res}
+            policy = make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed))
+            res, _ = evaluate(dspec, policy, n, cfg.seed)
+            out[fam][name] = {"n_fired": 0, "n_recovered": 0, "n_stage_recovered": 0, "recovery": float("nan"),
+                              **res}
         print(f"[disturbance] {fam}: " + ", ".join(f"{k} recovered {r['n_recovered']}/{r['n_fired']} fired "
                                                     f"(stage re-reached {r['n_stage_recovered']})"
                                                     for k, r in out[fam].items()) + f" ({time.time() - t0:.0f} s)")
@@ -171,7 +178,8 @@ def disturbance_table_of_run(run, n):
     """--disturbance-table RUN: Table q2_disturbance for every policy a finished run saved, of BC (its own
     column) and of FlowDPG offline and +online (the paper's two columns and their Δ), so that a run of one
     method (--method bc, or FlowDPG with --n-on 0) gets its table too."""
-    names = {"BC": "policy_bc_offline.pt", "Offline": "policy_flowdpg_offline.pt", "+Online": "policy_flowdpg_online.pt"}
+    names = {"BC": "policy_bc_offline.pt", "Offline": "policy_flowdpg_offline.pt",
+             "+Online": "policy_flowdpg_online.pt"}
     paths = {k: os.path.join(run, f) for k, f in names.items() if os.path.exists(os.path.join(run, f))}
     if not paths:
         raise FileNotFoundError(f"{run} holds none of {', '.join(names.values())} (needs a finished phase)")
@@ -189,7 +197,7 @@ def exit_with_parent(parent_pid, every_s=0.5):
     as soon as its parent, the learner or torchrun, is gone (SIGKILL included).  os._exit skips every
     finaliser, so the child ends whatever its main thread is doing: mid-rollout, blocked on a queue or a
     collective, or in multiprocessing's exit handler waiting on a queue's feeder thread that writes into a pipe
-    nobody reads any more (without it, such a worker outlived a killed learner forever)."""
+    nobody reads any more (without it, such a worker would outlive a killed learner forever)."""
     while os.getppid() == parent_pid:
         time.sleep(every_s)
     os._exit(0)
@@ -212,9 +220,10 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
                 if state is None:
                     return
             actor.load_state_dict(state["weights"])
-            eps = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True), [seed0 + n + i for i in range(cfg.rollout_episodes)])
-            n += len(eps)
-            outbox.put(eps)
+            episodes = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True),
+                               [seed0 + n + i for i in range(cfg.rollout_episodes)])
+            n += len(episodes)
+            outbox.put(episodes)
     except KeyboardInterrupt:                 # Ctrl-C reaches the whole process group: the learner stops us too
         return
 
@@ -233,7 +242,8 @@ class RolloutWorker:
 
     @staticmethod
     def _state(actor):
-        return {"dit": dataclasses.asdict(actor.cfg), "weights": {k: v.detach().cpu() for k, v in actor.state_dict().items()}}
+        return {"dit": dataclasses.asdict(actor.cfg),
+                "weights": {k: v.detach().cpu() for k, v in actor.state_dict().items()}}
 
     def _start(self):
         self.inbox, self.outbox = self.ctx.Queue(), self.ctx.Queue()
@@ -248,9 +258,11 @@ class RolloutWorker:
         if self.proc.is_alive():
             return
         if self.restarts >= self.max_restarts:
-            raise RuntimeError(f"rollout worker died {self.restarts + 1} times (exit code {self.proc.exitcode}); stopping")
+            raise RuntimeError(f"rollout worker died {self.restarts + 1} times (exit code {self.proc.exitcode}); "
+                               "stopping")
         self.restarts += 1
-        print(f"\n[online] rollout worker died (exit code {self.proc.exitcode}); restart {self.restarts}/{self.max_restarts}")
+        print(f"\n[online] rollout worker died (exit code {self.proc.exitcode}); "
+              f"restart {self.restarts}/{self.max_restarts}")
         self._start()
 
     def sync(self, actor):

@@ -86,7 +86,8 @@ def train_sarm(obs, z, phi, n_stages, cfg: SARMConfig, seed=0, log=print):
     zp, pp = model.predict(obs[val])
     metrics = {"sarm/stage_acc": (zp == z[val]).float().mean().item(),
                "sarm/progress_mae": (pp - phi[val]).abs().mean().item(), "sarm/n_annotated": len(obs)}
-    log(f"SARM: held-out stage accuracy {metrics['sarm/stage_acc']:.3f}, progress MAE {metrics['sarm/progress_mae']:.3f}")
+    log(f"SARM: held-out stage accuracy {metrics['sarm/stage_acc']:.3f}, "
+        f"progress MAE {metrics['sarm/progress_mae']:.3f}")
     return model, metrics
 
 

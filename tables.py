@@ -4,11 +4,12 @@ one after the other (or --jobs at a time), mean +- sample std in the layout of e
     python tables.py --table all --env toy --seeds 0 1 2 --jobs 2   # all three tables, two runs at a time
     python tables.py --table main --env toy --seeds 0 1 2        # Table main_airpods: BC, the 7 baselines, FlowDPG
     python tables.py --table ablation --env toy --seeds 0 1 2    # FlowDPG: full, w/o L_cons, w/o adaptive shift, both
-    python tables.py --table reward --env toy --seeds 0 1 2      # Eq. (chunkreward): full, w/o progress, stage, terminal
+    python tables.py --table reward --env toy --seeds 0 1 2      # Eq. (chunkreward): full, w/o progress, stage,
+                                                                 # terminal
     python tables.py --table main --env airpods --seeds 0 ...    # any train.py flag passes through (--n-off, --resume)
 
 On the toy the tables use the "toy-table" preset (config.PRESETS: the toy's with T = 4, batch 64 and fewer
-steps, so that the three tables over three seeds fit issue 11's ~45 minutes on two cores; README) unless
+steps, so that the three tables over several seeds fit a two-core CPU; their cost: docs/experiments.md) unless
 --preset says otherwise.  Each (seed, run) is one train.py run in <run-dir>/<run>/s<seed>/ (default run-dir
 runs/<env>-table-<table>): the main table is one run per family (FAMILY_RUNS), each ablation or reward
 variant one FlowDPG run.  Every run is resumable with --resume like any run; the tables are written as
@@ -158,42 +159,43 @@ def main(argv=None):
     p.add_argument("--table", choices=(*TABLES, "all"), required=True)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--jobs", type=int, default=1, help="runs in this many processes at a time (one per core)")
-    a, rest = p.parse_known_args(argv)
+    args, rest = p.parse_known_args(argv)
     if "--seed" in rest or "--method" in rest or "--seeds" in rest:
         p.error("--table sets the methods and --seeds the seeds: drop --seed/--method")
-    if a.jobs < 1:
-        p.error(f"--jobs must be positive, got {a.jobs}")
-    cfg, args = train.parse_args(rest)                     # every other flag checked before any work
-    if cfg.env == "toy" and args.preset is None:
+    if args.jobs < 1:
+        p.error(f"--jobs must be positive, got {args.jobs}")
+    cfg, train_args = train.parse_args(rest)               # every other flag checked before any work
+    if cfg.env == "toy" and train_args.preset is None:
         rest = ["--preset", "toy-table", *rest]
         cfg, _ = train.parse_args(rest)
-    tables = TABLES if a.table == "all" else (a.table,)
-    base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-table-{a.table}")
+    tables = TABLES if args.table == "all" else (args.table,)
+    base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-table-{args.table}")
     runs, sources = table_runs(tables)
-    work = [(s, f, *runs[f]) for f in runs for s in a.seeds]        # the main table's runs first: the longest
+    work = [(s, f, *runs[f]) for f in runs for s in args.seeds]     # the main table's runs first: the longest
     for s, f, _, _ in work:                                         # a finished run is not overwritten
         try:
             refuse_to_overwrite(os.path.join(base, f, f"s{s}"), cfg.resume)
         except ValueError as e:
             p.error(str(e))
     t0 = time.time()
-    if a.jobs == 1 or len(work) == 1:
+    if args.jobs == 1 or len(work) == 1:
         results = {(s, f): one_run(rest, flags, methods, s, base, f) for s, f, flags, methods in work}
     else:
-        results = parallel_runs(work, rest, base, a.jobs)
+        results = parallel_runs(work, rest, base, args.jobs)
     if distributed.WORLD.rank:                         # under torchrun rank 0 alone evaluates and reports
         return None
     groups = {train.NAMES[m]: FAMILY_TITLES[baselines.FAMILY[m]] for m in baselines.METHODS}
-    groups.update({"FlowDPG (offline)": FAMILY_TITLES["critic-gradient"], "FlowDPG (+online)": FAMILY_TITLES["critic-gradient"]})
+    groups.update({row: FAMILY_TITLES["critic-gradient"] for row in ("FlowDPG (offline)", "FlowDPG (+online)")})
     texts = []
     for t in tables:
         if t == "main":
-            per_seed = [main_table_rows([results[(s, slug(fam))] for fam in FAMILY_RUNS]) for s in a.seeds]
+            per_seed = [main_table_rows([results[(s, slug(fam))] for fam in FAMILY_RUNS]) for s in args.seeds]
         else:
-            per_seed = [{row: final_row(results[(s, f)], "FlowDPG") for row, f in sources[t].items()} for s in a.seeds]
-        texts.append(summarize_seeds(per_seed, env_spec(cfg), base, a.seeds, cfg.eval_episodes, stem=f"table_{t}",
+            per_seed = [{row: final_row(results[(s, f)], "FlowDPG") for row, f in sources[t].items()}
+                        for s in args.seeds]
+        texts.append(summarize_seeds(per_seed, env_spec(cfg), base, args.seeds, cfg.eval_episodes, stem=f"table_{t}",
                                      groups=groups if t == "main" else None, title=f"{TITLES[t]}, {cfg.env}"))
-    print(f"\n[tables] {', '.join(tables)}: {len(work)} runs over seeds {a.seeds}, {a.jobs} at a time, "
+    print(f"\n[tables] {', '.join(tables)}: {len(work)} runs over seeds {args.seeds}, {args.jobs} at a time, "
           f"{time.time() - t0:.0f} s; tables in {base}")
     return "\n\n".join(texts)
 

@@ -253,7 +253,10 @@ def run_demo(env, seed, cfg=DemoConfig()):
         a = c * d / max(np.linalg.norm(d), 1e-6) * min(1.0, np.linalg.norm(d) / STEP)
         a = np.clip(a + cfg.noise_std * rng.standard_normal(2), -1, 1)
         obs, r, term, trunc, info = env.step(a)
-        O.append(obs); A.append(a); Z.append(info["stage"]); P.append(info["progress"])
+        O.append(obs)
+        A.append(a)
+        Z.append(info["stage"])
+        P.append(info["progress"])
         done = term or trunc
     return {"obs": np.array(O, np.float32), "actions": np.array(A, np.float32), "stage": np.array(Z),
             "progress": np.array(P, np.float32), "success": bool(info["success"])}

@@ -52,14 +52,21 @@ import torch
 
 import baselines
 import distributed
-from checkpoints import Logger, load_ckpt, open_run_dir, rng_state, save_ckpt, save_policy, saved_evaluation, set_rng_state
-from config import (NAMES, Config, baseline_cfg, flowdpg_cfg, iql_cfg, method_list, parse_args, sarm_rcfg,
-                    sub_config)
+from checkpoints import (
+    Logger,
+    load_ckpt,
+    open_run_dir,
+    rng_state,
+    save_ckpt,
+    save_policy,
+    saved_evaluation,
+    set_rng_state,
+)
+from config import NAMES, Config, baseline_cfg, flowdpg_cfg, iql_cfg, method_list, parse_args, sarm_rcfg, sub_config
 from data import Normalizer, add_episodes, cat_buffers, chunk_episodes, env_spec, label_rewards, sample, to_tensors
-from dit import DiTConfig, VelocityField
 from distributed import WORLD
-from flowdpg import (add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule,
-                     update_direction_cosine)
+from dit import DiTConfig, VelocityField
+from flowdpg import add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule, update_direction_cosine
 from iql import CriticObjective, ValueHead, update_targets
 from reports import summarize_seeds, write_run_plots, write_table
 from rollouts import RolloutWorker, disturbance_table, evaluate, make_policy, rollout
@@ -326,7 +333,8 @@ def print_progress(ph, k, metrics):
     cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
     qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
     acs = (f" actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else " critic warm-up") + \
-        "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2), ("proj", "actor/proj_err", 3))
+        "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
+                                                                ("proj", "actor/proj_err", 3))
                 if key in metrics)
     print(f"\r[{ph.name}] step {k}/{ph.n_steps}{acs}{qs}{cs}" + (f" D_on {len(ph.on_buf['s'])}" if ph.online else ""),
           end="\n" if k == ph.n_steps else "", flush=True)
@@ -355,7 +363,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     online = ph.online
     if online:
         start_workers(ph, agent, cfg, norm)
-    for prm in agent.actor.s_embed.parameters():   # Algorithm 1's "backbone frozen" online (--freeze-state-embed-online)
+    # Algorithm 1's "backbone frozen" online (--freeze-state-embed-online)
+    for prm in agent.actor.s_embed.parameters():
         prm.requires_grad_(not (online and cfg.freeze_state_embed_online))
     agent.actor_fwd, agent.critic_fwd = distributed.wrap(agent.actor), distributed.wrap(agent.critic_obj)
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
@@ -433,7 +442,8 @@ def run_one(cfg):
 
     # 2. SARM on the annotated subset, frozen; rewards for every chunk, Eq. (chunkreward)
     annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))]
-    sarm, sarm_metrics = train_sarm(*(np.concatenate([e[key] for e in annotated]) for key in ("obs", "stage", "progress")),
+    sarm, sarm_metrics = train_sarm(*(np.concatenate([e[key] for e in annotated])
+                                      for key in ("obs", "stage", "progress")),
                                     len(spec["stage_names"]), sub_config(SARMConfig, cfg, steps="sarm_steps"),
                                     seed=cfg.seed)
     sarm.to("cpu")
@@ -471,13 +481,13 @@ def run_one(cfg):
         sampler = chunk_sampler(agent, pol, pol_extra, cfg)
         saved = os.path.join(run, f"policy_{phase}.pt")
         if done_before and not cfg.plots and os.path.exists(saved):
-            res, eps, how = saved_evaluation(saved), None, f" (saved evaluation, {saved})"
+            res, row_episodes, how = saved_evaluation(saved), None, f" (saved evaluation, {saved})"
         else:
-            res, eps, how = *evaluate(spec, make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
-                                                        sampler), cfg.eval_episodes, cfg.seed), ""
+            policy = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed), sampler)
+            res, row_episodes, how = *evaluate(spec, policy, cfg.eval_episodes, cfg.seed), ""
             save_policy(saved, agent, norm, cfg, res)
         policies[row] = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed + 1), sampler)
-        results[row], episodes[row], actors[row] = res, eps, pol
+        results[row], episodes[row], actors[row] = res, row_episodes, pol
         print(f"[eval] {row}: success {res['success']:.0%}, return {res['return']:.2f}{how}")
 
     # 6. reports: the table, the plots, a GIF (airpods), Table q2_disturbance (airpods)
@@ -498,7 +508,8 @@ def main(argv=None):
     cfg, args = parse_args(argv)
     if args.seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
-        all_results = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}"))) for s in args.seeds]
+        all_results = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}")))
+                       for s in args.seeds]
         summarize_seeds(all_results, env_spec(cfg), base, args.seeds, cfg.eval_episodes)
         return all_results
     return run_one(cfg)

@@ -1,4 +1,5 @@
-"""Shared fixtures: toy demonstrations and a small velocity field trained on them (BC, a few seconds)."""
+"""Shared fixtures: toy demonstrations, a small velocity field trained on them (BC, 600 steps), and an AirPods
+env per test module."""
 import os
 import sys
 
@@ -11,9 +12,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_env  # noqa: E402
 
 torch.set_num_threads(1)   # tiny models; extra threads only contend on a shared 2-core machine
+from data import Normalizer, chunk_episodes  # noqa: E402
 from dit import DiTConfig, VelocityField  # noqa: E402
 from flowdpg import FlowDPGConfig, flowdpg_loss  # noqa: E402
-from data import Normalizer, chunk_episodes  # noqa: E402
 
 H = 8
 
@@ -44,6 +45,15 @@ def trained_v(toy_data):
         loss.backward()
         opt.step()
     return v.eval()
+
+
+@pytest.fixture(scope="module")
+def env():
+    """One AirPodsEnv per test module (MuJoCo is imported only where a test asks for it)."""
+    import airpods_env
+    e = airpods_env.AirPodsEnv()
+    yield e
+    e.close()
 
 
 def torch_unact(norm, a):

@@ -10,7 +10,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import airpods_demos as D  # noqa: E402
 import airpods_env as E  # noqa: E402
 import airpods_scripted as S  # noqa: E402
-from test_airpods_env import env  # noqa: E402,F401  (the module-scoped AirPodsEnv fixture)
+
+pytestmark = pytest.mark.slow      # every test here runs the scripted demonstrator for whole episodes
 
 
 # ---------------------------------------------------------------- scripted demonstrator

@@ -10,13 +10,6 @@ import airpods_env as E  # noqa: E402
 import airpods_scripted as S  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = E.AirPodsEnv()
-    yield e
-    e.close()
-
-
 def _run_until(env, pred, noise=None, seed=0, max_steps=400):
     """Roll the noise-off demonstrator from reset(seed) until pred(info) holds; returns the last info."""
     obs, info = env.reset(seed=seed)
@@ -169,9 +162,9 @@ def test_task_difficulty_sets_grasp_radius_and_randomisation():
             env.step(a)
         d = np.linalg.norm(env.pinch_pose(0)[0] - site)
         assert 0.016 < d < 0.024, d
-        info = env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])[-1]
+        env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])
         for _ in range(3):
-            info = env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])[-1]
+            env.step(np.r_[np.zeros(4), 1.0, np.zeros(4), -1.0])
         assert (env.held(0) == "case") is (env is easy)      # capture radius 15 mm vs 30 mm
     with pytest.raises(ValueError, match="task must be one of"):
         E.AirPodsEnv(task="trivial")
@@ -236,7 +229,7 @@ def test_disturbance_adapt_grasp():
 
     info = _run_until(env, pred)
     assert info["stage"] == 2 and env.held(1) is None
-    after_R, after_L = env.body_pose("pod_R")[0], env.body_pose("pod_L")[0]
+    after_R = env.body_pose("pod_R")[0]
     assert np.linalg.norm(after_R[:2] - before["R"][:2]) > 0.03  # pods swapped spots in the tray
     assert np.sign(after_R[1] - E.TRAY_POS[1]) == np.sign(E.POD_TRAY_DY["L"])
 

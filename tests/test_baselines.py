@@ -45,7 +45,8 @@ def same(m, snap):
 
 
 class ToyHead(nn.Module):
-    """Analytic critic q(s, a) = -||a - target||^2 (both twins, targets alike), V = 0; its one parameter must stay put."""
+    """Analytic critic q(s, a) = -||a - target||^2 (both twins, targets alike), V = 0; its one parameter must stay
+    put."""
 
     def __init__(self, target):
         super().__init__()
@@ -96,7 +97,8 @@ def test_update_sample_and_where_gradients_go(method):
 def test_frozen_base_methods_start_at_the_base_policy():
     """pld / rlt heads start at zero (a = clip(a_base) / a_ref), so before training they deploy the BC policy."""
     torch.manual_seed(1)
-    actor, bcfg, s, x0 = perturb(VelocityField(DCFG)), bl.BaselineConfig(hidden=32), torch.randn(B, S), torch.randn(B, H, A)
+    actor, bcfg = perturb(VelocityField(DCFG)), bl.BaselineConfig(hidden=32)
+    s, x0 = torch.randn(B, S), torch.randn(B, H, A)
     base = euler_integrate(actor, s, x0, T).detach()
     for method in ("pld", "rlt"):
         extra = bl.make_extra(method, actor, S, A, H, bcfg, lr=1e-3)
@@ -196,7 +198,8 @@ def test_qam_lean_adjoint_is_the_exact_gradient_when_fine_equals_base():
     base = copy.deepcopy(actor)
     head = ToyHead(torch.full((H, A), 0.3))
     s, x0, h = torch.randn(B, S), torch.randn(B, H, A), 1.0 / T
-    xs, vbs, lams, x1 = bl.qam_trajectory(actor, base, head.q_min, s, x0, T, 0.7, True, torch.Generator().manual_seed(5))
+    xs, vbs, lams, x1 = bl.qam_trajectory(actor, base, head.q_min, s, x0, T, 0.7, True,
+                                          torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)
     x, leaves = x0.clone().requires_grad_(True), []
     for i in range(T):

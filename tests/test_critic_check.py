@@ -1,10 +1,11 @@
-"""tools/airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q by Eq. (adaptive)."""
+"""tools/airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q by
+Eq. (adaptive)."""
 import torch
 import torch.nn as nn
 
-from tools.airpods_critic_check import steered_sampler
 from dit import DiTConfig, VelocityField, sample_actions
 from iql import IQLConfig, ValueHead
+from tools.airpods_critic_check import steered_sampler
 
 B, H, A, S, T = 4, 3, 10, 6, 4
 

@@ -116,7 +116,7 @@ def test_observation_clip_bounds_z_scores_and_is_saved(tmp_path):
 @pytest.mark.parametrize("ratio,n_on", [(0.5, 4), (0.25, 2), (0.0, 0), (1.0, 8)])
 def test_online_batch_ratio(ratio, n_on):
     """train.mixed_batch: offline all rows from D_off; online, the share --online-ratio from D_on (0.5 is the
-    paper's 1:1, drawn as before the flag existed: D_off's half first, from the same generator)."""
+    paper's 1:1: D_off's half first, then D_on's, from the same generator)."""
     off = {"s": torch.zeros(50, 1)}
     on = {"s": torch.ones(30, 1)}
     b = train.mixed_batch(off, on, 8, ratio, torch.Generator().manual_seed(0))
@@ -126,5 +126,6 @@ def test_online_batch_ratio(ratio, n_on):
         g, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
         off2 = {"s": torch.arange(50.0)[:, None]}
         on2 = {"s": 100 + torch.arange(30.0)[:, None]}
-        old = torch.cat([off2["s"][torch.randint(50, (4,), generator=g2)], on2["s"][torch.randint(30, (4,), generator=g2)]])
-        assert torch.equal(train.mixed_batch(off2, on2, 8, 0.5, g)["s"], old)
+        expected = torch.cat([off2["s"][torch.randint(50, (4,), generator=g2)],
+                              on2["s"][torch.randint(30, (4,), generator=g2)]])
+        assert torch.equal(train.mixed_batch(off2, on2, 8, 0.5, g)["s"], expected)

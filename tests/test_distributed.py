@@ -11,6 +11,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+pytestmark = pytest.mark.slow      # every test here starts processes (gloo ranks, torchrun)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env", "toy", "--log-every", "10", "--batch-size", "64", "--ckpt-every", "1000"]
 
@@ -134,4 +136,5 @@ def test_torchrun_toy_with_two_rollout_workers_then_resume(tmp_path):
     # a 2-rank checkpoint cannot be resumed by one process
     q = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *args, "--resume"], capture_output=True,
                        text=True, timeout=300, cwd=ROOT)
-    assert q.returncode != 0 and "was written by 2 rank(s); resume it with the same number" in q.stderr, q.stderr[-2000:]
+    assert q.returncode != 0 and "was written by 2 rank(s); resume it with the same number" in q.stderr, \
+        q.stderr[-2000:]

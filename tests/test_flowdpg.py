@@ -4,8 +4,17 @@ import torch
 import torch.nn as nn
 
 from dit import DiTConfig, VelocityField, euler_integrate
-from flowdpg import (FlowDPGConfig, adaptive_shift, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, interpolate,
-                     lambda_schedule, project_clean_action, q_gradient)
+from flowdpg import (
+    FlowDPGConfig,
+    adaptive_shift,
+    dpg_adjoint_grad,
+    dpg_bptt_loss,
+    flowdpg_loss,
+    interpolate,
+    lambda_schedule,
+    project_clean_action,
+    q_gradient,
+)
 from iql import IQLConfig, ValueHead
 
 B, H, A, S = 6, 4, 3, 5

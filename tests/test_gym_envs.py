@@ -69,6 +69,7 @@ def test_make_builds_the_right_env_and_task():
         env.close()
 
 
+@pytest.mark.slow
 def test_registration_is_idempotent():
     """Importing twice and reloading the modules neither warns nor raises, and make() still works."""
     code = """if True:
@@ -95,8 +96,8 @@ def test_registration_is_idempotent():
 
 # ---------------------------------------------------------------- seeding
 def test_toy_seeding_is_the_default_rng_stream():
-    """reset(seed) draws from Gymnasium's np_random, which is np.random.default_rng(seed)'s stream: the same
-    scene as before the env became a gymnasium.Env (the start x and the key are its first three draws)."""
+    """reset(seed) draws from Gymnasium's np_random, which is np.random.default_rng(seed)'s stream: the start x
+    and the key are its first three draws."""
     obs, _ = gymnasium.make("flowdpg/Toy-v0").reset(seed=5)
     rng = np.random.default_rng(5)
     x0 = rng.uniform(-0.3, 0.3)

@@ -32,7 +32,8 @@ def test_readme_tables_are_the_committed_results():
     for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
         res = results.load(os.path.basename(path)[:-len(".json")])
         assert results.render(res) in docs, f"docs/results.md is stale for {path} (python -m tools.results)"
-        assert res["command"].startswith(("python ", "OMP_NUM_THREADS")) and re.fullmatch(r"[0-9a-f]{40}", res["commit"])
+        assert res["command"].startswith(("python ", "OMP_NUM_THREADS"))
+        assert re.fullmatch(r"[0-9a-f]{40}", res["commit"]), res["commit"]
 
 
 def test_tables_are_printed_from_their_numbers():
@@ -62,7 +63,7 @@ def test_tables_are_printed_from_their_numbers():
     assert checked >= 2
 
 
-HISTORY = re.compile(r"\bsessions? [0-9]|\bissues? #?[0-9]|\bissue #[0-9]|AIRPODS_NOTES", re.I)
+HISTORY = re.compile(r"\bsessions? [0-9]|\bissues? #?[0-9]|\bissue #[0-9]|" + "AIRPODS" + "_NOTES", re.I)
 HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
 
 
@@ -84,8 +85,9 @@ def test_the_toy_runs_without_mujoco(tmp_path):
     """python train.py --env toy with MuJoCo unimportable: a tiny run trains and evaluates, and never imports it."""
     code = ("import sys; sys.modules['mujoco'] = None; sys.argv = ['train.py']; import train; "
             "res = train.main(['--env', 'toy', '--n-off', '6', '--n-on', '4', '--n-sync', '2', '--n-warmup', '2', "
-            "'--n-demos', '6', '--eval-episodes', '2', '--sarm-steps', '5', '--log-every', '2', '--rollout-every', '2', "
-            "'--rollout-episodes', '1', '--batch-size', '8', '--no-plots', '--run-dir', sys.argv[0] + '_run']); "
+            "'--n-demos', '6', '--eval-episodes', '2', '--sarm-steps', '5', '--log-every', '2', "
+            "'--rollout-every', '2', '--rollout-episodes', '1', '--batch-size', '8', '--no-plots', "
+            "'--run-dir', sys.argv[0] + '_run']); "
             "assert list(res) == ['BC', 'FlowDPG (offline)', 'FlowDPG (+online)'], res; "
             "assert 'mujoco' not in {m for m in sys.modules if sys.modules[m] is not None}; print('ok')")
     code = code.replace("sys.argv[0] + '_run'", repr(str(tmp_path / "run")))

@@ -8,6 +8,7 @@ from dit import DiTConfig, VelocityField, euler_integrate, sample_actions
 from sarm import RewardConfig, SARMConfig, chunk_reward, train_sarm
 
 
+@pytest.mark.slow
 def test_sarm_learns_toy_stages():
     demos = toy_env.generate_demos(40, seed=11)
     obs = np.concatenate([e["obs"] for e in demos])

@@ -94,6 +94,7 @@ def _cosines(toy_data, trained_v, stage, n_batches=32, batch=32, seed=0):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage,setting", [(0, "unimodal (key stage)"), (1, "multimodal (gate stage, 2 ways)")])
 def test_flowdpg_direction_agrees_with_bptt_dpg(toy_data, trained_v, stage, setting):
     c = _cosines(toy_data, trained_v, stage)
@@ -103,6 +104,7 @@ def test_flowdpg_direction_agrees_with_bptt_dpg(toy_data, trained_v, stage, sett
     assert c.mean() > 3 * sem
 
 
+@pytest.mark.slow
 def test_one_flowdpg_step_raises_analytic_q(toy_data, trained_v):
     v = copy.deepcopy(trained_v)
     g = torch.Generator().manual_seed(1)

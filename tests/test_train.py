@@ -26,13 +26,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env", "toy", "--n-off", "20", "--n-on", "10", "--n-sync", "5", "--n-warmup", "5", "--n-demos", "12",
         "--eval-episodes", "3", "--sarm-steps", "20", "--log-every", "5", "--diag-every", "5", "--ckpt-every", "10",
         "--rollout-every", "5", "--rollout-episodes", "2", "--batch-size", "16", "--no-plots"]
-WITH_PLOTS = [x for x in TINY if x != "--no-plots"]      # the tests that check the figures (plotting is ~10 s)
+WITH_PLOTS = [x for x in TINY if x != "--no-plots"]      # the tests that check the figures (plotting is slow)
 
 
 def read_metrics(run):
     return [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl"))]
 
 
+@pytest.mark.slow
 def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     run = str(tmp_path / "run")
     results = train.main(WITH_PLOTS + ["--run-dir", run])
@@ -70,7 +71,8 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     assert same == pytest.approx(results["FlowDPG (+online)"])
     assert deploy_check.parse_setting("8:5:2c", cfg["horizon"]) == (8, 5, 2.0, True)     # x0 = 2 sign(z)
     assert deploy_check.parse_setting("8:5:0.5", cfg["horizon"]) == (8, 5, 0.5, False)
-    for bad_setting in ("8-5", "0:0:0", f"8:{cfg['horizon'] + 1}:0", "8:0:-1", "8:0:inf", "8:0:nan", "8:0:c", "8:0:1cc"):
+    for bad_setting in ("8-5", "0:0:0", f"8:{cfg['horizon'] + 1}:0", "8:0:-1", "8:0:inf", "8:0:nan", "8:0:c",
+                        "8:0:1cc"):
         with pytest.raises(SystemExit, match="deploy_check: setting"):
             deploy_check.parse_setting(bad_setting, cfg["horizon"])
     bad = os.path.join(run, "corrupt.pt")
@@ -81,6 +83,7 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
         evaluate.main(["policy", os.path.join(run, "policy_bc_offline.pt"), "--disturbance", "regrasp"])
 
 
+@pytest.mark.slow
 def test_methods_draw_one_batch_stream(tmp_path):
     """Paired comparison: every method draws the same mini-batches (and BC's x0, t), so FlowDPG with
     lambda_max = 0 trains the same actor as BC, bit for bit (its critic and the toy's cosine diagnostic, which
@@ -102,6 +105,7 @@ def test_methods_draw_one_batch_stream(tmp_path):
     assert max((bc[key] - fd5[key]).abs().max().item() for key in bc) > 1e-4
 
 
+@pytest.mark.slow
 def test_freeze_state_embed_online_keeps_only_the_state_mlp(tmp_path):
     """--freeze-state-embed-online: the online phase leaves the DiT's state MLP (s_embed) as the offline phase
     ended it, and trains everything else; the offline phase is not affected."""
@@ -119,6 +123,7 @@ def test_freeze_state_embed_online_keeps_only_the_state_mlp(tmp_path):
     assert all(torch.equal(ck[False][0][k], ck[True][0][k]) for k in ck[False][0])     # offline: the same
 
 
+@pytest.mark.slow
 def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     """A run killed in a phase before that phase's first checkpoint: on --resume the phase starts over, and the
     lines it had logged are not left beside the new ones."""
@@ -133,6 +138,7 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     assert os.path.getsize(os.path.join(run, "curves.png")) > 0
 
 
+@pytest.mark.slow
 def test_resume_reports_a_finished_phase_s_saved_evaluation(tmp_path, capsys):
     """--resume --no-plots: a phase that had finished is not evaluated again (its row is the evaluation saved with
     its policy, and the policy file is not rewritten); a phase trained again is evaluated again.  The table is
@@ -160,8 +166,9 @@ def test_resume_reports_a_finished_phase_s_saved_evaluation(tmp_path, capsys):
 
 
 def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_config(tmp_path):
-    """evaluate.py summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named by the
-    config field that differs; an identical repeat (a re-evaluated offline phase) is kept once; seeds checked."""
+    """evaluate.py summarize RUN,RUN per seed: rows merged across folders; a repeated row with other results is named
+    by the config field that differs; an identical repeat (a re-evaluated offline phase) is kept once; seeds
+    checked."""
     stages = data.ENVS["toy"]("standard")["stage_names"]
 
     def run(name, seed, rows, **cfg):
@@ -187,7 +194,8 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
     base = tmp_path / "seeds"                                   # summarize DIR: DIR/s<seed>/, one run each
     for sd in (0, 1):
         shutil.copytree(tmp_path / f"on{sd}", base / f"s{sd}")
-    assert [list(r) for r in evaluate.main(["summarize", str(base)])] == [["FlowDPG (offline)", "FlowDPG (+online)"]] * 2
+    assert [list(r) for r in evaluate.main(["summarize", str(base)])] == \
+        [["FlowDPG (offline)", "FlowDPG (+online)"]] * 2
     assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +10 / +10 | +10.0 ± 0.0 |" in open(base / "summary.md").read()
     with pytest.raises(ValueError, match="one argument is one seed"):
         evaluate.main(["summarize", groups[0] + "," + groups[1].split(",")[0], "--out", out])
@@ -211,6 +219,7 @@ def test_seed_summary_prints_the_paired_difference(tmp_path):
     assert open(tmp_path / "summary.md").read().strip() == text.strip()
 
 
+@pytest.mark.slow
 def test_kill_and_resume_loses_nothing(tmp_path):
     run = str(tmp_path / "run")
     args = [sys.executable, "train.py"] + TINY + ["--n-off", "400", "--ckpt-every", "50", "--run-dir", run]
@@ -249,11 +258,12 @@ def test_kill_and_resume_loses_nothing(tmp_path):
                                       (["--obs", "relative"], "--obs is for --env airpods"),
                                       (["--max-steps", "50"], "--max-steps is for --env airpods"),
                                       (["--demo-disturbed", "4"], "--demo-disturbed is for --env airpods"),
-                                      (["--env", "airpods", "--demo-disturbed", "-1"], "--demo-disturbed must be >= 0, got -1"),
+                                      (["--env", "airpods", "--demo-disturbed", "-1"],
+                                       "--demo-disturbed must be >= 0, got -1"),
                                       (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
                                       (["--device", "cuda:7"], "CUDA is not available")])
 def test_bad_cli_input_gets_one_line_message(argv, msg, capsys):
-    """In process (each python start costs ~5 s); the next test runs the command line itself."""
+    """In process (a python start re-imports torch, which is slow); the next test runs the command line itself."""
     if "cuda" in argv[-1] and torch.cuda.is_available():
         pytest.skip("CUDA present")
     with pytest.raises(SystemExit) as e:
@@ -263,13 +273,15 @@ def test_bad_cli_input_gets_one_line_message(argv, msg, capsys):
     assert len(err.strip().splitlines()) == 1 and msg in err, err
 
 
+@pytest.mark.slow
 def test_bad_cli_input_from_the_command_line(tmp_path):
     """python train.py with a bad flag: exit 2, one line, no traceback, and no run folder made."""
     run = str(tmp_path / "run")
     out = subprocess.run([sys.executable, "train.py", "--n-off", "-3", "--run-dir", run], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "Traceback" not in out.stderr
-    assert out.stderr.strip().splitlines()[-1] == "train.py: error: --n-off must be positive, got -3 (see python train.py --help)"
+    assert out.stderr.strip().splitlines()[-1] == \
+        "train.py: error: --n-off must be positive, got -3 (see python train.py --help)"
     assert not os.path.exists(run)
 
 
@@ -320,6 +332,7 @@ def test_pld_scale_and_rlt_beta_flags_reach_the_adapters():
                                                        baselines.BaselineConfig().rlt_beta) == (0.1, 0.1)
 
 
+@pytest.mark.slow
 def test_dsrl_check_measures_the_noise_bound_and_evaluates_bc_as_the_run_did(tmp_path):
     """tools/dsrl_check.py on a tiny DSRL run: ||pi_w(s)|| within its bound scale sqrt(H A), and its "x0 ~ N(0, I)" row
     is the run's own BC row (the toy deploys from x0 ~ N(0, I): same policy, noise draws and episodes)."""
@@ -389,6 +402,7 @@ def test_stage_time_progress_labels():
     assert phi == pytest.approx([0.0, 0.25, 0.5, 0.5 + 1 / 6, 0.5 + 2 / 6, 1.0])
 
 
+@pytest.mark.slow
 def test_airpods_is_wired_into_the_trainer(tmp_path):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4", "--rollout-every", "4",
@@ -431,6 +445,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
         evaluate.main(["disturbances", run])
 
 
+@pytest.mark.slow
 def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     """--obs relative: the demonstrations get relative_features appended to their stored states (the file keeps
     the 48), the evaluation env observes the same 97 numbers, and the policy is built for them."""
@@ -457,12 +472,14 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     online_data_check.main([run, "--phase", "bc_offline", "--episodes", "1", "--n", "16"])
     rows = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| D_")]
     assert len(rows) == 5 and rows[0].startswith("| D_off (demonstrations) | all |")
-    assert [r.split(" | ")[0] for r in rows[1:]] == ["| D_on, execute 5 of H 10"] * 2 + ["| D_on, execute 10 of H 10"] * 2
+    assert [r.split(" | ")[0] for r in rows[1:]] == \
+        ["| D_on, execute 5 of H 10"] * 2 + ["| D_on, execute 10 of H 10"] * 2
     assert all(0 < float(r.split(" | ")[2]) < 1e6 for r in rows)                       # L_BC, finite
     with pytest.raises(ValueError, match="the toy has one observation"):
         data.ENVS["toy"]("standard", "relative")
 
 
+@pytest.mark.slow
 def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
     cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "2"])
     demos = data.ENVS["toy"]("standard")["demos"](4, 0, "data")
@@ -481,6 +498,7 @@ def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
         w.stop()
 
 
+@pytest.mark.slow
 def test_online_phase_with_async_worker(tmp_path):
     res = train.main(TINY + ["--async-rollouts", "--run-dir", str(tmp_path / "run")])
     rows = read_metrics(str(tmp_path / "run"))
@@ -488,6 +506,7 @@ def test_online_phase_with_async_worker(tmp_path):
     assert [r["step"] for r in rows if r["phase"] == "flowdpg_online"][-1] == 10
 
 
+@pytest.mark.slow
 def test_two_rollout_workers_both_deliver_and_a_killed_one_is_restarted(capsys):
     cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "1", "--rollout-workers", "2"])
     assert cfg.rollout_workers == 2
@@ -527,7 +546,8 @@ def wait_gone(pids, timeout=15):
     """The pids that are still alive (not zombies) after up to timeout seconds."""
     deadline = time.time() + timeout
     while True:
-        alive = [p for p in pids if os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().split(") ")[1][0] != "Z"]
+        alive = [p for p in pids
+                 if os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().split(") ")[1][0] != "Z"]
         if not alive or time.time() > deadline:
             return alive
         time.sleep(0.1)
@@ -554,6 +574,7 @@ def _kill_when(proc, ck, lo, hi, log, timeout=600):
     raise AssertionError(f"{ck} never reached a step in ({lo}, {hi}); exit code {proc.poll()}: {log.read()[-500:]}")
 
 
+@pytest.mark.slow
 def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
     """AirPods, tiny: SIGKILL in the offline phase, resume; SIGKILL in the online phase (async worker),
     resume; the run ends with every logged step exactly once and the online buffer carried over."""
@@ -607,6 +628,7 @@ def _kill_at(proc, cond, what, timeout=300):
     raise AssertionError(f"never killed {what}: exit code {proc.poll()}")
 
 
+@pytest.mark.slow
 def test_resume_after_three_kills_is_exact(tmp_path):
     """The toy with in-process rollouts is deterministic under a seed: killed (SIGKILL) mid-offline, between
     the offline and online phase, and mid-online, and resumed each time, it ends with the same results.json
@@ -639,6 +661,7 @@ def test_resume_after_three_kills_is_exact(tmp_path):
                 assert torch.equal(a[part][k], b[part][k]), (name, part, k)
 
 
+@pytest.mark.slow
 def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
     """tables.py --table all trains BC, the seven baselines and FlowDPG on the same data (tiny sizes) and writes
     Table main_airpods' layout with family headings, the ablation and the reward table; their "full" rows are
@@ -663,7 +686,8 @@ def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
     runs = {d: json.load(open(tmp_path / "all" / d / "s0" / "config.json")) for d in os.listdir(tmp_path / "all")
             if os.path.isdir(tmp_path / "all" / d)}     # one run per family, one per variant; no "full" runs
     assert {d: c["method"] for d, c in runs.items() if c["method"] != "flowdpg"} == \
-        {"critic_gradient": "qam,flowdpg", "auxiliary_module": "bc,dsrl,pld,rlt", "value_conditioning": "rabc,awr,recap"}
+        {"critic_gradient": "qam,flowdpg", "auxiliary_module": "bc,dsrl,pld,rlt",
+         "value_conditioning": "rabc,awr,recap"}
     assert len(runs) == 9 and {c["ode_steps"] for c in runs.values()} == {4}     # the toy-table preset
     run = tmp_path / "all" / "auxiliary_module" / "s0"
     bc = torch.load(run / "policy_bc_offline.pt", weights_only=True)["actor"]
@@ -672,8 +696,10 @@ def test_tables_all_run_every_method_and_share_the_full_rows(tmp_path):
         assert pol["method"] == m and all(torch.equal(bc[k], pol["actor"][k]) for k in bc)
     with pytest.raises(ValueError, match="is a dsrl policy"):
         evaluate.main(["policy", str(run / "policy_dsrl_online.pt")])
-    cfgs = [json.load(open(tmp_path / "all" / d / "s0" / "config.json")) for d in ("w_o_L_cons", "w_o_both", "w_o_stage")]
-    assert (cfgs[0]["use_cons"], cfgs[0]["adaptive"], cfgs[1]["use_cons"], cfgs[1]["adaptive"]) == (False, True, False, False)
+    cfgs = [json.load(open(tmp_path / "all" / d / "s0" / "config.json"))
+            for d in ("w_o_L_cons", "w_o_both", "w_o_stage")]
+    assert (cfgs[0]["use_cons"], cfgs[0]["adaptive"], cfgs[1]["use_cons"], cfgs[1]["adaptive"]) == \
+        (False, True, False, False)
     assert (cfgs[2]["use_stage"], cfgs[2]["use_progress"], cfgs[0]["use_stage"]) == (False, True, True)
     # the ablation table alone, seeds 0 and 1, two runs at a time in their own processes, each printing into
     # its own log: seed 0 gives the rows above (the toy's in-process rollouts make a run deterministic), its

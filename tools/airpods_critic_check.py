@@ -1,5 +1,4 @@
-"""Critic diagnostics of a finished AirPods run (issue 9, step 3): does the learned critic carry what
-FlowDPG's shift needs?
+"""Critic diagnostics of a finished AirPods run: does the learned critic carry what FlowDPG's shift needs?
 
     python -m tools.airpods_critic_check runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
     python -m tools.airpods_critic_check runs/RUN --steer 0 0.01 0.03 [--steer-dims right-xyz]    # (e) alone
@@ -29,7 +28,6 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
       diagnostic of the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
-import os
 import sys
 
 import numpy as np
@@ -39,12 +37,11 @@ import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, demo_script
 from checkpoints import load_run
-from data import chunk_episodes, env_spec
-from dit import VelocityField, sample_actions
-from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
-from iql import ValueHead
-from rollouts import evaluate, make_policy, rollout
 from config import flowdpg_cfg
+from data import chunk_episodes, env_spec
+from dit import sample_actions
+from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
+from rollouts import evaluate, make_policy, rollout
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
 
@@ -68,7 +65,8 @@ def replay_attempts(demos, task, noise=1.0):
                 if not k.endswith("_ok") and c != prev.get(k, 0):
                     last = (k, c)
             prev = dict(stats)
-            seg.append(last); ok.append((stats.get("insert_R_ok", 0), stats.get("insert_L_ok", 0)))
+            seg.append(last)
+            ok.append((stats.get("insert_R_ok", 0), stats.get("insert_L_ok", 0)))
             pod = env.held(1)
             held.append(pod)
             vec.append(env.slot_world(pod[-1])[0] - env.body_pose(pod)[0] if pod in ("pod_R", "pod_L")
@@ -92,7 +90,8 @@ def replay_attempts(demos, task, noise=1.0):
                     lab[start:i] = (KEYS.index(k), int(good), serial)
                     serial += 1
                 start = i
-        labels.append(lab); vecs.append(np.asarray(vec))
+        labels.append(lab)
+        vecs.append(np.asarray(vec))
     return np.concatenate(labels), np.concatenate(vecs)
 
 
@@ -102,15 +101,15 @@ def policy_attempts(cfg, norm, actor, head, n, seed):
     that stage, failed if it never does.  Prints the chunk counts, mean Q and the AUC, over all chunks of the
     stage and over those of its first 20 steps (before a stuck pod is plain to see)."""
     spec = env_spec(cfg)
-    eps = rollout(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)),
-                  [20_000_000 + 1000 * seed + i for i in range(n)])
+    episodes = rollout(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed)),
+                       [20_000_000 + 1000 * seed + i for i in range(n)])
     print(f"(a') policy rollouts (x0 = {'0' if cfg.x0_zero else 'N(0, I)'}), {n} episodes, success "
-          f"{np.mean([e['success'] for e in eps]):.0%}: stage | episodes good / failed | chunks good / failed | "
+          f"{np.mean([e['success'] for e in episodes]):.0%}: stage | episodes good / failed | chunks good / failed | "
           f"mean Q good / failed | AUC | AUC first 20 steps")
     for z in (3, 5):
         out = {1: [], 0: []}, {1: [], 0: []}
         n_ep = {1: 0, 0: 0}
-        for e in eps:
+        for e in episodes:
             idx = np.flatnonzero(e["stage"][:-1] == z)
             if not len(idx):
                 continue
@@ -120,12 +119,13 @@ def policy_attempts(cfg, norm, actor, head, n, seed):
             with torch.no_grad():
                 q = head.q_min(torch.as_tensor(norm.obs(ch["obs"][idx]), dtype=torch.float32),
                                torch.as_tensor(norm.act(ch["actions"][idx]), dtype=torch.float32)).numpy()
-            out[0][good].append(q); out[1][good].append(q[:20])
+            out[0][good].append(q)
+            out[1][good].append(q[:20])
         cat = lambda l: np.concatenate(l) if l else np.zeros(0)
         (ga, fa), (g20, f20) = ((cat(o[1]), cat(o[0])) for o in out)
         mq = lambda x: x.mean() if len(x) else float("nan")
-        print(f"    {STAGE_NAMES[z]:12s} | {n_ep[1]} / {n_ep[0]} | {len(ga)} / {len(fa)} | {mq(ga):.3f} / {mq(fa):.3f} | "
-              f"{auc(ga, fa):.3f} | {auc(g20, f20):.3f}")
+        print(f"    {STAGE_NAMES[z]:12s} | {n_ep[1]} / {n_ep[0]} | {len(ga)} / {len(fa)} | "
+              f"{mq(ga):.3f} / {mq(fa):.3f} | {auc(ga, fa):.3f} | {auc(g20, f20):.3f}")
 
 
 def steered_sampler(actor, head, ode_steps, c, eps, dims=None):
@@ -185,17 +185,19 @@ def main(argv=None):
                    help="(e) only: evaluate the deployed policy with its chunks shifted by C along grad_a Q (C >= 0)")
     p.add_argument("--steer-episodes", type=int, default=50)
     p.add_argument("--steer-dims", choices=sorted(STEER_DIMS), default="all")
-    a = p.parse_args(argv)
-    if a.steer is not None and (a.steer_episodes < 1 or not all(np.isfinite(c) and c >= 0 for c in a.steer)):
-        raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {a.steer} and {a.steer_episodes}")
-    torch.manual_seed(a.seed)
-    cfg, norm, ema, raw, head = load_run(a.run, a.phase)
+    args = p.parse_args(argv)
+    if args.steer is not None and (args.steer_episodes < 1 or not all(np.isfinite(c) and c >= 0 for c in args.steer)):
+        raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {args.steer} and "
+                         f"{args.steer_episodes}")
+    torch.manual_seed(args.seed)
+    cfg, norm, ema, raw, head = load_run(args.run, args.phase)
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
-    if a.steer is not None:                     # (e) alone: it is the slow part (an evaluation per C)
-        steer_table(cfg, norm, ema, head, a.steer, a.steer_episodes, a.steer_dims)
+    if args.steer is not None:                  # (e) alone: it is the slow part (an evaluation per C)
+        steer_table(cfg, norm, ema, head, args.steer, args.steer_episodes, args.steer_dims)
         return 0
-    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, getattr(cfg, "demo_disturbed", 0))
+    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise,
+                                   getattr(cfg, "demo_disturbed", 0))
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)
@@ -203,7 +205,8 @@ def main(argv=None):
     with torch.no_grad():
         q_all = torch.cat([q_fn(s_all[i:i + 4096], x_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
         adv_all = q_all - torch.cat([head.value(s_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
-    print(f"run {a.run} ({a.phase}): {len(demos)} demos, {len(s_all)} chunks; Q over the data mean {q_all.mean():.3f}, "
+    print(f"run {args.run} ({args.phase}): {len(demos)} demos, {len(s_all)} chunks; "
+          f"Q over the data mean {q_all.mean():.3f}, "
           f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
 
     # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
@@ -217,11 +220,11 @@ def main(argv=None):
         print(f"    {k:12s} | {len(g)} / {len(f)} ({ng_att} / {nf_att}) | {g.mean() if len(g) else float('nan'):.3f} / "
               f"{f.mean() if len(f) else float('nan'):.3f} | {auc(g, f):.3f} | {auc(adv_all[mg], adv_all[mf]):.3f}")
 
-    if a.rollouts:
-        policy_attempts(cfg, norm, ema, head, a.rollouts, a.seed)
+    if args.rollouts:
+        policy_attempts(cfg, norm, ema, head, args.rollouts, args.seed)
 
     # (b) Q-discrepancy and the shift's Q gain on a random subset
-    idx = torch.randperm(len(s_all))[:a.n]
+    idx = torch.randperm(len(s_all))[:args.n]
     s, x1 = s_all[idx], x_all[idx]
     fcfg = flowdpg_cfg(cfg)
     rows = []
@@ -264,7 +267,7 @@ def main(argv=None):
 
     # (d) grad_a Q vs the pod-to-pocket direction on held-pod states of the insertion stages (dataset chunks)
     sel = np.flatnonzero(np.isin(ch["z"], (3, 5)) & ~np.isnan(vec[:, 0]))
-    sel = sel[torch.randperm(len(sel))[:a.n].numpy()]
+    sel = sel[torch.randperm(len(sel))[:args.n].numpy()]
     if len(sel):
         g = q_gradient(q_fn, s_all[sel], x_all[sel]).numpy()              # (n, H, A), normalised actions
         rng_ = np.maximum(norm.act_high - norm.act_low, 1e-6)
@@ -276,7 +279,8 @@ def main(argv=None):
         c_demo = cs(demo_m[:, :2], v[:, :2])
         print(f"(d) held-pod chunks in insert stages (n {len(sel)}): cos(grad_a Q, pod->pocket) xyz mean "
               f"{c3.mean():+.3f} (share > 0 {np.mean(c3 > 0):.2f}), xy mean {c2.mean():+.3f} (share > 0 "
-              f"{np.mean(c2 > 0):.2f}); for reference, cos(demo chunk's xy motion, pod->pocket xy) {c_demo.mean():+.3f}")
+              f"{np.mean(c2 > 0):.2f}); for reference, cos(demo chunk's xy motion, pod->pocket xy) "
+              f"{c_demo.mean():+.3f}")
     return 0
 
 

@@ -77,21 +77,21 @@ def main():
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pixels", action="store_true", help="also time obs_mode='pixels' (3 cameras, 96x96)")
-    a = p.parse_args()
+    args = p.parse_args()
     env = E.AirPodsEnv()
-    actions, states, spec, r = record(env, a.seed)
+    actions, states, spec, r = record(env, args.seed)
     T = len(actions)
     assert len(states) == T, (len(states), T)
     env_t, phys_in_env, raw_t = [], [], []
-    for _ in range(a.repeats):
-        te, tp = time_env(env, a.seed, actions)
+    for _ in range(args.repeats):
+        te, tp = time_env(env, args.seed, actions)
         env_t.append(te)
         phys_in_env.append(tp)
         raw_t.append(time_raw(env, states, spec))
     te, tp, tr = (float(np.median(x)) for x in (env_t, phys_in_env, raw_t))
     print(f"scene: nq={env.model.nq} nv={env.model.nv} ngeom={env.model.ngeom}; dt={E.PHYSICS_DT}s, "
           f"{E.SUBSTEPS} substeps per env step ({E.CONTROL_HZ} Hz); episode: {T} steps, success={r['success']}")
-    print(f"medians over {a.repeats} repeats (OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}):")
+    print(f"medians over {args.repeats} repeats (OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}):")
     print(f"  env.step            : {T / te:8.1f} env steps/s   ({1e3 * te / T:.3f} ms/step)")
     print(f"  raw mj_step (nstep={E.SUBSTEPS}): {T / tr:8.1f} steps/s       ({1e3 * tr / T:.3f} ms/step) "
           f"= {T * E.SUBSTEPS / tr:.0f} mj_step/s")
@@ -99,11 +99,11 @@ def main():
     print(f"  overhead (controller + Python) vs raw physics: {100 * (te / tr - 1):.1f}%  "
           f"(vs physics measured inside env.step: {100 * (te / tp - 1):.1f}%)")
     print(f"  real-time factor (simulated seconds / wall seconds): {T / E.CONTROL_HZ / te:.1f}x")
-    if a.pixels:
+    if args.pixels:
         penv = E.AirPodsEnv(obs_mode="pixels", image_size=96)
         ts = []
-        for _ in range(max(1, a.repeats // 2)):
-            penv.reset(seed=a.seed)
+        for _ in range(max(1, args.repeats // 2)):
+            penv.reset(seed=args.seed)
             t0 = time.perf_counter()
             for act in actions[:100]:
                 penv.step(act)

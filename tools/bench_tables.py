@@ -1,9 +1,9 @@
 """Benchmark (not a test): the time of one learner step (train.update: the method's actor update, then the
 critics, V and the EMA targets) of every method of the comparison tables, at a preset's network sizes, for
 several ODE step counts T and batch sizes.  It says where the tables' training time goes and what a cheaper
-table preset would save (issue 11 asks for the three toy tables over three seeds in about 45 minutes).
+table preset would save.
 
-    OMP_NUM_THREADS=1 python -m tools.bench_tables                        # the toy preset; T 8 and 4; batch 128 and 64
+    OMP_NUM_THREADS=1 python -m tools.bench_tables           # the toy preset; T 8 and 4; batch 128 and 64
     OMP_NUM_THREADS=1 python -m tools.bench_tables --env airpods --steps 8 --batches 128
 
 The batches are synthetic, with the env's observation and action sizes (the time does not depend on the
@@ -36,22 +36,22 @@ def synthetic_batch(n, obs_dim, act_dim, horizon, gen):
             "phi_next": torch.rand(n, generator=gen)}
 
 
-def step_times(env, T, batch, repeats):
-    """{method: median seconds of one train.update} at the env preset's sizes with ode_steps T, batch size batch."""
-    cfg, _ = train.parse_args(["--env", env, "--ode-steps", str(T), "--batch-size", str(batch)])
+def step_times(env, T, batch_size, repeats):
+    """{method: median seconds of one train.update} at the env preset's sizes with ode_steps T and batch_size."""
+    cfg, _ = train.parse_args(["--env", env, "--ode-steps", str(T), "--batch-size", str(batch_size)])
     probe = env_spec(cfg)["make"]()
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     torch.manual_seed(0)
     agents = {"bc": train.make_agent(cfg, obs_dim, act_dim, "bc")}
     for m in MAIN[1:]:
         agents[m] = train.make_agent(cfg, obs_dim, act_dim, m, base=agents["bc"].policy)
-    b = synthetic_batch(batch, obs_dim, act_dim, cfg.horizon, torch.Generator().manual_seed(0))
+    batch = synthetic_batch(batch_size, obs_dim, act_dim, cfg.horizon, torch.Generator().manual_seed(0))
     k = cfg.n_warmup + 1                                 # lambda at lambda_max, as for most of a run
     times = {m: [] for m in MAIN}
     for rep in range(repeats + 1):                       # the first round warms up and is not counted
-        for m, ag in agents.items():
+        for m, agent in agents.items():
             t0 = time.perf_counter()
-            train.update(ag, b, cfg, k, diagnostics=False)
+            train.update(agent, batch, cfg, k, diagnostics=False)
             if rep:
                 times[m].append(time.perf_counter() - t0)
     return cfg, {m: statistics.median(v) for m, v in times.items()}
@@ -63,15 +63,15 @@ def main(argv=None):
     p.add_argument("--steps", type=int, nargs="+", default=[8, 4], help="ODE steps T")
     p.add_argument("--batches", type=int, nargs="+", default=[128, 64])
     p.add_argument("--repeats", type=int, default=5)
-    a = p.parse_args(argv)
-    if a.repeats < 1 or min(a.steps) < 1 or min(a.batches) < 1:
+    args = p.parse_args(argv)
+    if args.repeats < 1 or min(args.steps) < 1 or min(args.batches) < 1:
         p.error("--repeats, --steps and --batches must be positive")
     torch.set_num_threads(1)
-    print(f"one learner step (train.update), median of {a.repeats}, ms; {a.env} preset, 1 thread")
+    print(f"one learner step (train.update), median of {args.repeats}, ms; {args.env} preset, 1 thread")
     rows = []
-    for T in a.steps:
-        for B in a.batches:
-            cfg, t = step_times(a.env, T, B, a.repeats)
+    for T in args.steps:
+        for B in args.batches:
+            cfg, t = step_times(args.env, T, B, args.repeats)
             steps = {m: cfg.n_off + (0 if m == "bc" else cfg.n_on) for m in MAIN}
             per_seed = sum(t[m] * steps[m] for m in MAIN) + N_VARIANT_RUNS * t["flowdpg"] * steps["flowdpg"]
             qam_share = t["qam"] * steps["qam"] / per_seed

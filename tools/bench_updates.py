@@ -3,7 +3,8 @@ adjoint-DPG vs BC) and the critics'.
 
     python -m tools.bench_updates                              # CPU-sized DiT, T = 4, 12, 32
     python -m tools.bench_updates --preset paper --device cuda --steps 12    # the paper's sizes on a GPU
-    python -m tools.bench_updates --preset paper --device cpu --steps 12 --repeats 1 --batch 8   # the same on CPU, small batch
+    python -m tools.bench_updates --preset paper --device cpu --steps 12 --repeats 1 --batch 8   # the same on CPU,
+                                                                                                 # small batch
 
 One actor update = forward, backward and AdamW step of the actor, on the same DiT, critic and batch.
   bc       flow-matching BC (lambda = 0, no critic)
@@ -63,9 +64,9 @@ class SavedBytes:
 def one_update(method, v, opt, head, s, x1, T, cfg, critic=None):
     q_fn = lambda s, a: head.q_min(s, a)
     if method == "critic":                               # critic = (CriticObjective, its optimiser, batch)
-        obj, opt_c, b = critic
+        obj, opt_c, batch = critic
         opt_c.zero_grad(set_to_none=True)
-        lv, lq = obj(s, x1, b["r"], b["s_next"], b["done"])
+        lv, lq = obj(s, x1, batch["r"], batch["s_next"], batch["done"])
         (lv + lq).backward()
         opt_c.step()
         update_targets(head, 0.005)
@@ -112,20 +113,21 @@ def main():
     p.add_argument("--methods", nargs="+", choices=["bc", "flowdpg", "bptt", "adjoint", "critic"],
                    default=["bc", "flowdpg", "bptt", "adjoint", "critic"])
     p.add_argument("--batch", type=int, default=None, help="batch size (default: the preset's)")
-    a = p.parse_args()
-    if a.repeats < 1 or min(a.steps) < 1 or (a.batch is not None and a.batch < 2):
+    args = p.parse_args()
+    if args.repeats < 1 or min(args.steps) < 1 or (args.batch is not None and args.batch < 2):
         p.error("--repeats and every --steps value must be positive, --batch at least 2")
-    if a.device.startswith("cuda") and not torch.cuda.is_available():
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
         p.error("CUDA requested but not available")
-    dev, P = torch.device(a.device), dict(PRESETS[a.preset], **({"batch": a.batch} if a.batch else {}))
+    dev, P = torch.device(args.device), dict(PRESETS[args.preset], **({"batch": args.batch} if args.batch else {}))
     torch.manual_seed(0)
-    v = VelocityField(DiTConfig(P["horizon"], P["action_dim"], P["state_dim"], P["dim"], P["depth"], P["heads"])).to(dev)
+    v = VelocityField(DiTConfig(P["horizon"], P["action_dim"], P["state_dim"], P["dim"], P["depth"],
+                                P["heads"])).to(dev)
     head = ValueHead(P["state_dim"], P["horizon"] * P["action_dim"], IQLConfig()).to(dev)   # the paper's 3x512
     opt = torch.optim.AdamW(v.parameters(), lr=1e-4)
     opt_c = torch.optim.AdamW([*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()], lr=1e-4)
-    b = {"r": torch.randn(P["batch"], device=dev), "s_next": torch.randn(P["batch"], P["state_dim"], device=dev),
-         "done": torch.zeros(P["batch"], device=dev)}
-    critic = (CriticObjective(head, 0.7, 0.99, P["horizon"]), opt_c, b)
+    batch = {"r": torch.randn(P["batch"], device=dev), "s_next": torch.randn(P["batch"], P["state_dim"], device=dev),
+             "done": torch.zeros(P["batch"], device=dev)}
+    critic = (CriticObjective(head, 0.7, 0.99, P["horizon"]), opt_c, batch)
     s = torch.randn(P["batch"], P["state_dim"], device=dev)
     x1 = torch.randn(P["batch"], P["horizon"], P["action_dim"], device=dev)
     cfg = FlowDPGConfig()
@@ -134,24 +136,24 @@ def main():
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU"
     print(f"device {dev} ({name}), torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"DiT {P['depth']}x{P['heads']}x{P['dim']} ({n_par / 1e6:.1f} M params), critics + V {n_crit / 1e6:.1f} M, "
-          f"batch {P['batch']}, H {P['horizon']}, A {P['action_dim']}, median of {a.repeats}")
+          f"batch {P['batch']}, H {P['horizon']}, A {P['action_dim']}, median of {args.repeats}")
     mem_name = "peak CUDA MB" if dev.type == "cuda" else "saved-for-backward MB"
     print(f"{'T':>3} {'method':>8} {'ms':>9} {'x BC':>6} {mem_name:>22} {'x BC':>6}")
-    for T in a.steps:
-        for m in a.methods:                                  # warm-up
+    for T in args.steps:
+        for m in args.methods:                               # warm-up
             measure(m, v, opt, head, s, x1, T, cfg, dev, critic)
-        times, mems = {m: [] for m in a.methods}, {}
-        for _ in range(a.repeats):
-            for m in a.methods:
+        times, mems = {m: [] for m in args.methods}, {}
+        for _ in range(args.repeats):
+            for m in args.methods:
                 dt, mb = measure(m, v, opt, head, s, x1, T, cfg, dev, critic)
                 times[m].append(dt)
                 mems[m] = mb
         med = {m: statistics.median(ts) for m, ts in times.items()}
-        ref = "bc" if "bc" in med else a.methods[0]
+        ref = "bc" if "bc" in med else args.methods[0]
         if "bptt" in med and "flowdpg" in med:
             print(f"T = {T}: BPTT-DPG / FlowDPG actor update: time x{med['bptt'] / med['flowdpg']:.2f}, "
                   f"memory x{mems['bptt'] / max(mems['flowdpg'], 1):.2f}")
-        for m in a.methods:
+        for m in args.methods:
             print(f"{T:>3} {m:>8} {1e3 * med[m]:>9.1f} {med[m] / med[ref]:>6.2f} {mems[m] / 2**20:>22.1f} "
                   f"{mems[m] / max(mems[ref], 1):>6.2f}")
 

@@ -1,5 +1,5 @@
-"""Deployment settings of a saved flow policy (issue 9, step 1): re-evaluate it with other ODE steps T, another
-executed length, or another starting noise scale, without retraining.
+"""Deployment settings of a saved flow policy: re-evaluate it with other ODE steps T, another executed length,
+or another starting noise scale, without retraining.
 
     python -m tools.deploy_check runs/RUN/policy_bc_offline.pt --episodes 50 --settings 8:5:0 16:5:0 8:3:0 8:5:0.5
 
@@ -31,7 +31,8 @@ def parse_setting(text, horizon):
     except ValueError:
         raise SystemExit(f"deploy_check: setting {text!r} is not T:EXECUTE:SIGMA or T:EXECUTE:SIGMAc (e.g. 8:5:0)")
     if T <= 0 or not 0 <= ex <= horizon or not 0 <= sigma < math.inf:
-        raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, finite SIGMA >= 0")
+        raise SystemExit(f"deploy_check: setting {text!r} needs T > 0, 0 <= EXECUTE <= H = {horizon}, "
+                         "finite SIGMA >= 0")
     return T, ex, sigma, corners
 
 
@@ -41,25 +42,25 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's training seed)")
     p.add_argument("--settings", nargs="+", default=["8:5:0"], metavar="T:EXECUTE:SIGMA[c]")
-    a = p.parse_args(argv)
-    if a.episodes <= 0:
+    args = p.parse_args(argv)
+    if args.episodes <= 0:
         p.error("--episodes must be positive")
-    if not os.path.isfile(a.policy):
-        p.error(f"{a.policy} not found: pass a saved policy_<phase>.pt of a finished run")
+    if not os.path.isfile(args.policy):
+        p.error(f"{args.policy} not found: pass a saved policy_<phase>.pt of a finished run")
     try:
-        cfg, _, _ = load_policy(a.policy)               # a corrupt or unsafe file: one line, before any work
+        cfg, _, _ = load_policy(args.policy)            # a corrupt or unsafe file: one line, before any work
     except ValueError as e:
         p.error(str(e))
-    settings = [parse_setting(s, cfg.horizon) for s in a.settings]
-    print(f"{a.policy}: {cfg.env} ({cfg.task}), trained with T {cfg.ode_steps}, execute {cfg.execute} of H "
-          f"{cfg.horizon}, x0_zero {cfg.x0_zero}; {a.episodes} episodes")
+    settings = [parse_setting(s, cfg.horizon) for s in args.settings]
+    print(f"{args.policy}: {cfg.env} ({cfg.task}), trained with T {cfg.ode_steps}, execute {cfg.execute} of H "
+          f"{cfg.horizon}, x0_zero {cfg.x0_zero}; {args.episodes} episodes")
     print("  T  execute  sigma  Overall    Avg  per stage")
     for T, ex, sigma, corners in settings:
         t0 = time.time()
-        res = run_setting(a.policy, a.episodes, a.seed, T, ex, sigma, corners)
+        res = run_setting(args.policy, args.episodes, args.seed, T, ex, sigma, corners)
         stages = " / ".join(f"{100 * res[k]:.0f}" for k in res if k.startswith("stage/"))
-        print(f"{T:3d}  {ex:7d}  {sigma:5.2f}{'c' if corners else ' '} {100 * res['success']:6.0f}%  {100 * res['avg']:4.0f}%  {stages}"
-              f"  ({time.time() - t0:.0f} s)", flush=True)
+        print(f"{T:3d}  {ex:7d}  {sigma:5.2f}{'c' if corners else ' '} {100 * res['success']:6.0f}%  "
+              f"{100 * res['avg']:4.0f}%  {stages}  ({time.time() - t0:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":

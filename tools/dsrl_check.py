@@ -39,38 +39,40 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("run", help="a run folder with policy_bc_offline.pt and DSRL's steps in metrics.jsonl")
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 2.0], help="corner scales c of x0 = c sign(N(0, I))")
+    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 2.0],
+                   help="corner scales c of x0 = c sign(N(0, I))")
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's)")
-    a = p.parse_args(argv)
-    if a.episodes < 1 or any(not np.isfinite(c) or c <= 0 for c in a.scales):
+    args = p.parse_args(argv)
+    if args.episodes < 1 or any(not np.isfinite(c) or c <= 0 for c in args.scales):
         p.error("--episodes must be positive and every --scales value a positive number")
-    pol_path = os.path.join(a.run, "policy_bc_offline.pt")
+    pol_path = os.path.join(args.run, "policy_bc_offline.pt")
     if not os.path.exists(pol_path):
         p.error(f"{pol_path} not found: the run must have trained and evaluated BC")
     try:                                            # no DSRL steps, or a corrupt policy: one line, before any work
-        norms = noise_norms(a.run)
+        norms = noise_norms(args.run)
         cfg, norm, _ = load_policy(pol_path)
     except ValueError as e:
         p.error(str(e))
     dim = cfg.horizon * len(norm.act_low)
-    saved = json.load(open(os.path.join(a.run, "config.json")))
-    scale = saved.get("dsrl_noise_scale", 2.0)     # runs saved before --dsrl-noise-scale had the bound 2
-    print(f"[dsrl] ||pi_w(s)|| (median / max over logged steps); bound noise_scale sqrt(H A) = {scale * dim ** 0.5:.2f}, "
+    saved = json.load(open(os.path.join(args.run, "config.json")))
+    scale = saved.get("dsrl_noise_scale", 2.0)     # a config.json without the field: bound 2
+    print(f"[dsrl] ||pi_w(s)|| (median / max over logged steps); bound noise_scale sqrt(H A) = "
+          f"{scale * dim ** 0.5:.2f}, "
           f"E||N(0, I)|| ~ sqrt(H A) = {dim ** 0.5:.2f}")
     for ph, (med, mx, n) in norms.items():
         print(f"  {ph}: {med:.2f} / {mx:.2f} over {n} logged steps ({med / (scale * dim ** 0.5):.1%} of the bound)")
 
-    seed = cfg.seed if a.seed is None else a.seed
+    seed = cfg.seed if args.seed is None else args.seed
     rules = [("x0 = 0", 0.0, False), ("x0 ~ N(0, I)", 1.0, False),
-             *[(f"x0 = {c:g} sign(N(0, I))", c, True) for c in a.scales]]
-    print(f"[dsrl] frozen BC ({pol_path}), {a.episodes} episodes each (seed {seed}), deploy_check.run_setting:")
+             *[(f"x0 = {c:g} sign(N(0, I))", c, True) for c in args.scales]]
+    print(f"[dsrl] frozen BC ({pol_path}), {args.episodes} episodes each (seed {seed}), deploy_check.run_setting:")
     rows = {}
     for name, sigma, corners in rules:
-        res = rows[name] = run_setting(pol_path, a.episodes, seed, cfg.ode_steps, cfg.execute, sigma, corners)
+        res = rows[name] = run_setting(pol_path, args.episodes, seed, cfg.ode_steps, cfg.execute, sigma, corners)
         stages = " / ".join(f"{100 * res[k]:.0f}" for k in res if k.startswith("stage/"))
         own = "  (the run's deployment)" if name == ("x0 = 0" if cfg.x0_zero else "x0 ~ N(0, I)") else ""
-        print(f"  {name:24s} Overall {100 * res['success']:3.0f} %  Avg {100 * res['avg']:3.0f} %  stages {stages}{own}",
-              flush=True)
+        print(f"  {name:24s} Overall {100 * res['success']:3.0f} %  Avg {100 * res['avg']:3.0f} %  "
+              f"stages {stages}{own}", flush=True)
     return norms, rows
 
 

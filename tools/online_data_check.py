@@ -1,12 +1,12 @@
-"""What the online phase's data asks of the actor (issue 9, step 4): L_BC of a finished AirPods run's actor on
-its own exploratory rollouts, against L_BC on the demonstrations.
+"""What the online phase's data asks of the actor: L_BC of a finished AirPods run's actor on its own
+exploratory rollouts, against L_BC on the demonstrations.
 
     python -m tools.online_data_check runs/RUN [--phase flowdpg_offline] [--episodes 16] [--n 2048] [--seed 0]
                                 [--obs-clip Z]
 
 The online phase of Algorithm alg:main trains the actor on 1:1 batches of D_off and D_on, and on AirPods L_BC
-on those batches is 4-5 times its offline value (AIRPODS_NOTES.md, sessions 3-6). A guess from session 5:
-with execute < H (the preset runs 5 of each 10-step chunk), every stored D_on chunk a_{t:t+H} is stitched from
+on those batches is several times its offline value (docs/experiments.md). One candidate cause: with
+execute < H (the preset runs 5 of each 10-step chunk), every stored D_on chunk a_{t:t+H} is stitched from
 two or more sampled chunks, so it is no sample of the flow. This measures it. The rollouts are the online
 phase's own (the deployed EMA actor, x0 ~ N(0, I) as in `rollouts.make_policy(explore=True)`), once with the
 run's execute and once executing whole chunks (execute = H); their chunks (`data.chunk_episodes`, one per
@@ -57,37 +57,39 @@ def main(argv=None):
     p.add_argument("--n", type=int, default=2048, help="chunks per row (a random subset where there are more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--obs-clip", type=float, default=None, help="clip observation z-scores (default: the run's)")
-    a = p.parse_args(argv)
-    if a.episodes <= 0 or a.n <= 0 or (a.obs_clip is not None and not a.obs_clip >= 0):
+    args = p.parse_args(argv)
+    if args.episodes <= 0 or args.n <= 0 or (args.obs_clip is not None and not args.obs_clip >= 0):
         p.error("--episodes and --n must be positive, --obs-clip >= 0")
     try:
-        cfg, norm, ema, raw, _ = load_run(a.run, a.phase)
+        cfg, norm, ema, raw, _ = load_run(args.run, args.phase)
     except ValueError as e:
         print(f"online_data_check.py: error: {e}", file=sys.stderr)
         sys.exit(2)
     actor = raw if raw is not None else ema
-    if a.obs_clip is not None:
-        norm = dataclasses.replace(norm, clip=a.obs_clip)
+    if args.obs_clip is not None:
+        norm = dataclasses.replace(norm, clip=args.obs_clip)
     spec = env_spec(cfg)
-    rng = np.random.default_rng(a.seed)
-    pick = lambda idx: idx if len(idx) <= a.n else rng.choice(idx, a.n, replace=False)
+    rng = np.random.default_rng(args.seed)
+    pick = lambda idx: idx if len(idx) <= args.n else rng.choice(idx, args.n, replace=False)
     demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, getattr(cfg, "demo_disturbed", 0))
     off = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
     z_demo = np.abs(norm.z(off["obs"])).max()
-    rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), a.seed), "-")]
+    rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), args.seed),
+             "-")]
     for exe in dict.fromkeys([cfg.execute or cfg.horizon, cfg.horizon]):
         c = SimpleNamespace(**{**vars(cfg), "execute": exe})
-        pol = make_policy(ema, norm, c, torch.Generator().manual_seed(a.seed), explore=True)
-        eps = rollout(spec, pol, [7_000_000 + a.seed * 1000 + i for i in range(a.episodes)])
-        ch, t = chunk_episodes(eps, cfg.horizon, spec["time_in_obs"]), window_starts(eps)
-        succ = f"{np.mean([e['success'] for e in eps]):.0%}"
+        pol = make_policy(ema, norm, c, torch.Generator().manual_seed(args.seed), explore=True)
+        episodes = rollout(spec, pol, [7_000_000 + args.seed * 1000 + i for i in range(args.episodes)])
+        ch, t = chunk_episodes(episodes, cfg.horizon, spec["time_in_obs"]), window_starts(episodes)
+        succ = f"{np.mean([e['success'] for e in episodes]):.0%}"
         for name, mask in (("re-planning starts (t mod execute = 0)", t % exe == 0), ("other starts", t % exe != 0)):
             if mask.any():
                 rows.append((f"D_on, execute {exe} of H {cfg.horizon}", name,
-                             *bc_loss(actor, norm, ch, pick(np.flatnonzero(mask)), a.seed), succ))
-        print(f"[rollouts] execute {exe}: {len(eps)} episodes, {len(ch['obs'])} chunks, success {succ}", flush=True)
-    print(f"\n{a.run} ({a.phase}), observation clip {norm.clip:g} (0: off): L_BC of the trained actor over up "
-          f"to {a.n} chunks per row; the demonstrations' largest |z| is {z_demo:.1f}\n")
+                             *bc_loss(actor, norm, ch, pick(np.flatnonzero(mask)), args.seed), succ))
+        print(f"[rollouts] execute {exe}: {len(episodes)} episodes, {len(ch['obs'])} chunks, success {succ}",
+              flush=True)
+    print(f"\n{args.run} ({args.phase}), observation clip {norm.clip:g} (0: off): L_BC of the trained actor over up "
+          f"to {args.n} chunks per row; the demonstrations' largest |z| is {z_demo:.1f}\n")
     print("| data | windows | L_BC mean | ± | median | states with some \\|z\\| > 10 | rollout success |\n"
           "|---|---|---|---|---|---|---|")
     for r in rows:
