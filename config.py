@@ -27,11 +27,12 @@ NAMES = {"bc": "BC", "flowdpg": "FlowDPG", "bptt": "BPTT-DPG", "adjoint": "Adjoi
          "recap": "RECAP", "dsrl": "DSRL", "pld": "PLD", "rlt": "RLT", "qam": "QAM"}       # table rows
 
 
-def setting(default, meaning, rule=None, choices=None, flag=None):
+def setting(default, meaning, rule=None, choices=None, flag=None, section=None):
     """A Config field: its default, its one-line meaning (the flag's --help), its valid range and choices.
     rule: "> 0", ">= 0", ">= 1" or an interval "(0, 1]"; choices: the allowed values; flag: the flag's name
-    where it is not the field's (booleans get --flag and --no-flag)."""
-    return field(default=default, metadata={"help": meaning, "rule": rule, "choices": choices, "flag": flag})
+    where it is not the field's (booleans get --flag and --no-flag); section: a --help heading that starts here."""
+    return field(default=default, metadata={"help": meaning, "rule": rule, "choices": choices, "flag": flag,
+                                            "section": section})
 
 
 # ============================================================================ config
@@ -39,8 +40,7 @@ def setting(default, meaning, rule=None, choices=None, flag=None):
 class Config:
     """A run's settings. Defaults are the paper's Table hyperparams where they apply; PRESETS below hold the
     CPU presets, and `--preset` (default: the env's) is applied before the flags."""
-    # the run
-    env: str = setting("toy", "environment", choices=tuple(ENVS))
+    env: str = setting("toy", "environment", choices=tuple(ENVS), section="the run")
     method: str = setting("all", "all (= bc, flowdpg), one method, or a comma list of: " + ", ".join(METHODS))
     seed: int = setting(0, "seed of the data, the initial weights, the mini-batches and the evaluation")
     device: str = setting("cpu", "torch device: cpu, cuda or cuda:N")
@@ -49,8 +49,8 @@ class Config:
     data_dir: str = setting("data", "where AirPods dataset files are read from, or generated into")
     resume: bool = setting(False, "continue the run in --run-dir from its last checkpoint")
     plots: bool = setting(True, "write the run's figures and GIF (tables, metrics and policies are written always)")
-    # environment and data
-    task: str = setting("standard", "AirPods task difficulty: easy or standard (airpods_env.TASKS)")
+    task: str = setting("standard", "AirPods task difficulty: easy or standard (airpods_env.TASKS)",
+                        section="environment and data")
     obs: str = setting("state", "AirPods observation: state (48-D) or relative (+ object-relative features)",
                        choices=("state", "relative"))
     obs_clip: float = setting(0.0, "clip the observation z-scores to [-obs_clip, obs_clip] (0: off)", ">= 0")
@@ -60,8 +60,7 @@ class Config:
     max_steps: int = setting(0, "AirPods: time limit of evaluation and online episodes (0: the env's 600 steps)",
                              ">= 0")
     n_demos: int = setting(200, "demonstrations in D_off", ">= 1")
-    # flow policy (dit.py)
-    horizon: int = setting(30, "H, the action chunk's length", ">= 1")
+    horizon: int = setting(30, "H, the action chunk's length", ">= 1", section="flow policy (dit.py)")
     ode_steps: int = setting(12, "T, Euler steps of the ODE solve", ">= 1")
     execute: int = setting(0, "actions of each chunk executed before re-planning (0: all H)", ">= 0")
     x0_zero: bool = setting(False, "deployment starts the ODE solve at x0 = 0 (the mode of N(0, I)), not a draw")
@@ -69,8 +68,8 @@ class Config:
     dit_dim: int = setting(1024, "DiT width", ">= 1")
     dit_depth: int = setting(14, "DiT blocks", ">= 1")
     dit_heads: int = setting(16, "DiT attention heads", ">= 1")
-    # FlowDPG (flowdpg.py)
-    alpha: float = setting(FlowDPGConfig.alpha, "alpha, the guidance scale of Eq. (adaptive)", ">= 0")
+    alpha: float = setting(FlowDPGConfig.alpha, "alpha, the guidance scale of Eq. (adaptive)", ">= 0",
+                           section="FlowDPG (flowdpg.py)")
     eps: float = setting(FlowDPGConfig.eps, "epsilon, the stabiliser of Eq. (adaptive)", "> 0")
     lambda_max: float = setting(FlowDPGConfig.lambda_max, "lambda_max, the distillation weight after warm-up",
                                 "[0, 1]")
@@ -78,14 +77,13 @@ class Config:
     mu_cons: float = setting(FlowDPGConfig.mu_cons, "mu_cons, the weight of Eq. (cons)", ">= 0")
     use_cons: bool = setting(FlowDPGConfig.use_cons, "ablation: keep Eq. (cons)", flag="cons")
     adaptive: bool = setting(FlowDPGConfig.adaptive, "ablation: Eq. (adaptive); off: the raw shift alpha g")
-    # the baselines' own settings (baselines.py)
     dsrl_noise_scale: float = setting(BaselineConfig.dsrl_noise_scale,
-                                      "DSRL: bound of the noise actor, pi_w(s) = scale tanh(MLP(s))", "> 0")
+                                      "DSRL: bound of the noise actor, pi_w(s) = scale tanh(MLP(s))", "> 0",
+                                      section="the baselines' own settings (baselines.py)")
     pld_scale: float = setting(BaselineConfig.pld_scale, "PLD: residual bound xi, a = clip(a_base + xi tanh(d))",
                                "> 0")
     rlt_beta: float = setting(BaselineConfig.rlt_beta, "RLT: anchor weight beta of -Q + beta ||a - a_ref||^2", ">= 0")
-    # IQL (iql.py)
-    tau: float = setting(IQLConfig.tau, "tau, the expectile of Eq. (vloss)", "(0, 1)")
+    tau: float = setting(IQLConfig.tau, "tau, the expectile of Eq. (vloss)", "(0, 1)", section="IQL (iql.py)")
     gamma: float = setting(IQLConfig.gamma, "gamma, the discount per env step (a chunk bootstraps with gamma^H)",
                            "(0, 1]")
     rho: float = setting(IQLConfig.rho, "rho, the EMA rate of the target critics", "(0, 1]")
@@ -95,9 +93,8 @@ class Config:
                                       "(not in the paper)")
     critic_dropout: float = setting(IQLConfig.dropout, "Dropout in the critics' hidden layers, in their own losses "
                                     "only (not in the paper)", "[0, 1)")
-    # reward (sarm.py)
     beta_stage: float = setting(RewardConfig.beta_stage, "beta_stage, the stage term's weight in Eq. (chunkreward)",
-                                ">= 0")
+                                ">= 0", section="reward (sarm.py)")
     r_success: float = setting(RewardConfig.r_success, "r_term on success, Eq. (chunkreward)")
     r_fail: float = setting(RewardConfig.r_fail, "r_term on failure, Eq. (chunkreward)")
     use_progress: bool = setting(RewardConfig.use_progress, "reward ablation: the progress term", flag="progress")
@@ -105,8 +102,7 @@ class Config:
     use_terminal: bool = setting(RewardConfig.use_terminal, "reward ablation: the terminal term", flag="terminal")
     oracle_reward: bool = setting(False, "reward from the env's privileged stage and progress, not SARM")
     sarm_steps: int = setting(SARMConfig.steps, "SARM's training steps", ">= 1")
-    # optimisation
-    lr_actor: float = setting(1e-4, "actor learning rate", "> 0")
+    lr_actor: float = setting(1e-4, "actor learning rate", "> 0", section="optimisation")
     lr_critic: float = setting(1e-4, "critics' learning rate", "> 0")
     weight_decay: float = setting(1e-4, "AdamW weight decay", ">= 0")
     grad_clip: float = setting(1.0, "max global gradient norm, actor and critics alike", "> 0")
@@ -121,8 +117,7 @@ class Config:
     critic_warmup_on: int = setting(0, "online phase: the first steps update the critics only", ">= 0")
     freeze_state_embed_online: bool = setting(False, "online phase: keep the DiT's state MLP fixed (Algorithm 1's "
                                               "frozen backbone)")
-    # Algorithm 1
-    n_off: int = setting(10_000, "N_off, offline steps", ">= 1")
+    n_off: int = setting(10_000, "N_off, offline steps", ">= 1", section="Algorithm 1")
     n_on: int = setting(6_000, "N_on, online steps (0: no online phase)", ">= 0")
     n_sync: int = setting(2_000, "N_sync, steps between syncs of the deployed policy", ">= 1")
     rollout_every: int = setting(100, "online: learner steps between rollout batches", ">= 1")
@@ -132,8 +127,7 @@ class Config:
     rollout_workers: int = setting(1, "with --async-rollouts: worker processes, each its own seed stream", ">= 1")
     eval_episodes: int = setting(50, "evaluation episodes per policy", ">= 1")
     disturbance_trials: int = setting(50, "AirPods: Table q2_disturbance's trials per family (0: skip)", ">= 0")
-    # logging
-    log_every: int = setting(50, "steps between metric lines", ">= 1")
+    log_every: int = setting(50, "steps between metric lines", ">= 1", section="logging")
     diag_every: int = setting(100, "toy: steps between cos(FlowDPG update, BPTT-DPG gradient) checks", ">= 1")
     ckpt_every: int = setting(500, "steps between checkpoints", ">= 1")
 
@@ -256,20 +250,23 @@ def flag_of(f):
 
 def add_config_flags(p):
     """One flag per Config field, from its type and metadata; unset flags stay None (the preset's value)."""
+    group = p
     for f in fields(Config):
         meta = f.metadata
+        if meta["section"]:
+            group = p.add_argument_group(meta["section"])
         rule = f" [{rule_text(meta['rule'], f.name)}]" if meta["rule"] and f.type is not bool else ""
-        text = f"{meta['help']}{rule} (default {f.default!r}, or the preset's)"
+        text = f"{meta['help']}{rule}" + (f" (default {f.default})" if f.default != "" else "")
         if f.type is bool:
-            p.add_argument(flag_of(f), dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+            group.add_argument(flag_of(f), dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
-            p.add_argument(flag_of(f), dest=f.name, type=f.type, choices=meta["choices"], default=None, help=text,
+            group.add_argument(flag_of(f), dest=f.name, type=f.type, choices=meta["choices"], default=None, help=text,
                            metavar=f.name.upper() if not meta["choices"] else None)
 
 
-def one_line_parser(prog, description):
+def one_line_parser(prog, description, usage=None):
     """An ArgumentParser whose errors are one line on stderr and exit code 2: no usage dump, no traceback."""
-    p = argparse.ArgumentParser(prog=prog, description=description)
+    p = argparse.ArgumentParser(prog=prog, description=description, usage=usage)
 
     def one_line_error(msg):
         print(f"{prog}: error: {msg} (see python {prog} --help)", file=sys.stderr)
@@ -288,7 +285,10 @@ def config_from(args):
 
 def parse_args(argv=None):
     """train.py's command line -> (Config, the parsed namespace: .seeds, .preset)."""
-    p = one_line_parser("train.py", "FlowDPG offline-to-online training (Algorithm alg:main)")
+    p = one_line_parser("train.py", "FlowDPG offline-to-online training (Algorithm alg:main). Every flag left out "
+                        "takes the preset's value, then Config's default.",
+                        usage="python train.py [--env {toy,airpods}] [--method M] [--seeds S [S ...]] [--preset P] "
+                              "[FLAG ...]")
     p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="the CPU preset (default: the env's)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds, one after the other, and "
                    "their mean +- std")
