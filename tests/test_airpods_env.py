@@ -282,15 +282,46 @@ def test_time_limit_truncates():
 
 
 # ---------------------------------------------------------------- relative observations
+def _relative_features_from_mujoco(env, f):
+    """The pod, case and yaw features of relative_features, recomputed from MuJoCo's own bodies, sites and geoms
+    (not from the observation or the module's constants, except the pod's half height): per pod its offset
+    from its seat in the case frame, R_case^T (p_pod - p_slot site) - (0, 0, pod half height), and sin/cos of
+    twice its yaw relative to the case; the case minus the place pad's centre (z 0); per arm sin/cos of twice the
+    pinch site's yaw relative to each pod.  Returns the largest errors against f, one per group."""
+    import mujoco
+    m, d = env.model, env.data
+    body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+    site = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
+    yaw = lambda xmat: np.arctan2(xmat.reshape(3, 3)[1, 0], xmat.reshape(3, 3)[0, 0])
+    sincos2 = lambda a: np.array([np.sin(2 * a), np.cos(2 * a)])
+    case = body("case")
+    Rc, yc = d.xmat[case].reshape(3, 3), yaw(d.xmat[case])
+    err = np.zeros(4)
+    for j, k in enumerate(("R", "L")):
+        pod = body(f"pod_{k}")
+        seat = Rc.T @ (d.xpos[pod] - d.site_xpos[site(f"slot_{k}")]) - np.array([0.0, 0.0, E.POD_HALF[2]])
+        err[0] = max(err[0], np.abs(f[24 + 5 * j:27 + 5 * j] - seat).max())
+        err[1] = max(err[1], np.abs(f[27 + 5 * j:29 + 5 * j] - sincos2(yaw(d.xmat[pod]) - yc)).max())
+    pad = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "place_pad")]
+    err[2] = np.abs(f[34:37] - (d.xpos[case] - np.array([pad[0], pad[1], 0.0]))).max()
+    for i, arm in enumerate(E.ARMS):
+        hy = yaw(d.site_xmat[site(f"{arm}_pinch")])
+        for j, k in enumerate(("R", "L")):
+            want = sincos2(hy - yaw(d.xmat[body(f"pod_{k}")]))
+            err[3] = max(err[3], np.abs(f[39 + 6 * i + 2 * j:41 + 6 * i + 2 * j] - want).max())
+    return err
+
+
 def test_relative_observations_match_the_sites():
     """obs_mode "relative": the 48 state numbers, then relative_features of them, which agree with MuJoCo's own
     sites along a demonstration (the lid tab within 0.2 mm: the lid angle is read after the last substep's
-    integration, the sites before it), and a seated pod sits at its seat."""
+    integration, the sites before it), and a seated pod sits at its seat; the pod-seat, pod-yaw, case-pad and
+    hand-pod-yaw features agree with the same quantities recomputed from MuJoCo's bodies, sites and geoms."""
     env = E.AirPodsEnv(obs_mode="relative")
     obs, _ = env.reset(seed=1)
     assert obs.shape == env.observation_space.shape == (E.OBS_DIM + E.REL_DIM,) and obs.dtype == np.float32
     script = S.demo_script(env, S.DemoNoise.off(), np.random.default_rng(1))
-    worst = np.zeros(4)
+    worst, worst_more = np.zeros(4), np.zeros(4)
     for k, a in zip(range(400), script):
         obs, _, term, trunc, info = env.step(a)
         f = obs[E.OBS_DIM:]
@@ -302,12 +333,14 @@ def test_relative_observations_match_the_sites():
                 worst[j] = max(worst[j], np.abs(p - q - f[12 * i + 3 * j:12 * i + 3 * j + 3]).max())
             d = 2 * (hand_yaw - E.mat_yaw(env.body_pose("case")[1]))
             np.testing.assert_allclose(f[37 + 6 * i:39 + 6 * i], [np.sin(d), np.cos(d)], atol=1e-5)
+        worst_more = np.maximum(worst_more, _relative_features_from_mujoco(env, f))
         if info["stage"] >= 4:                          # the R pod is seated: its offset from the seat is small
             assert np.abs(f[24:27]).max() < E.CLEARANCE + 0.002 and f[28] > np.cos(np.deg2rad(20))
         if term or trunc:
             break
     assert info["stage"] >= 4
     assert worst[[0, 2, 3]].max() < 1e-5 and worst[1] < 2e-4, worst
+    assert worst_more.max() < 1e-5, worst_more
     with pytest.raises(ValueError, match="expects state observations"):
         E.relative_features(np.zeros(E.OBS_DIM + 1))
     with pytest.raises(ValueError, match="obs_mode must be one of"):

@@ -131,6 +131,40 @@ def test_awr_update_uses_the_critic_advantage():
     assert m_hi["actor/adv_mean"] > m_lo["actor/adv_mean"] and m_hi["actor/w_mean"] > m_lo["actor/w_mean"]
 
 
+@pytest.mark.parametrize("mu_cons", [0.0, 0.5])
+def test_awr_loss_is_the_advantage_weighted_flow_matching_loss(monkeypatch, mu_cons):
+    """With x0 and t fixed, AWR's loss is mean_i w_i l_i by hand: w_i = min(exp(A_i / beta), w_max), A_i = min_j
+    Q_j(s_i, a_i) - V(s_i) from two different critics, l_i = ||v_theta(x_t, t, s) - u_t||^2 (+ mu_cons Eq. cons)."""
+    import flowdpg
+    torch.manual_seed(0)
+    actor, b = make_actor("awr"), make_batch(n=16)
+    head = ValueHead(S, H * A, IQLConfig(hidden=32, layers=2))
+    with torch.no_grad():                                  # spread the advantages over a few units
+        for net, k in ((head.q1, 30.0), (head.q2, 30.0), (head.v, 5.0)):
+            net[-1].weight.mul_(k)
+    g = torch.Generator().manual_seed(1)
+    x0, t = torch.randn(16, H, A, generator=g), torch.rand(16, generator=g)
+    monkeypatch.setattr(bl, "flow_terms", lambda v, s, x1: flowdpg.flow_terms(v, s, x1, x0=x0, t=t))
+    bcfg = bl.BaselineConfig(hidden=32, mu_cons=mu_cons, awr_beta=0.5, awr_w_max=4.0)
+    with torch.no_grad():
+        q1, q2 = head.q_both(b["s"], b["a"])
+        adv = torch.where(q1 < q2, q1, q2) - head.value(b["s"])
+        w = torch.exp(adv / 0.5).clamp(max=4.0)
+        x_t = (1 - t.view(-1, 1, 1)) * x0 + t.view(-1, 1, 1) * b["a"]
+        vt = actor(x_t, t, b["s"])
+        fm = (vt - (b["a"] - x0)).pow(2).flatten(1).sum(-1)
+        cons = (x_t + (1 - t.view(-1, 1, 1)) * vt - b["a"]).pow(2).flatten(1).sum(-1)
+        per = fm + mu_cons * cons
+    assert (q1 < q2).any() and (q2 < q1).any()                       # the twin minimum switches in the batch
+    assert (w == 4.0).any() and (w < 1.0).any()                      # clipped and down-weighted samples
+    m = bl.actor_update("awr", actor, torch.optim.Adam(actor.parameters()), {}, head, b, bcfg, 0, T, 1.0)
+    assert m["actor/loss"] == pytest.approx((w * per).mean().item(), rel=1e-5)
+    assert m["actor/loss"] != pytest.approx(per.mean().item(), rel=1e-2)            # unweighted would differ
+    assert m["actor/bc"] == pytest.approx(fm.mean().item(), rel=1e-5)
+    assert m["actor/adv_mean"] == pytest.approx(adv.mean().item(), rel=1e-5, abs=1e-6)
+    assert m["actor/w_mean"] == pytest.approx(w.mean().item(), rel=1e-5)
+
+
 def test_rabc_weights_follow_progress_eqs_8_9():
     mu, sigma, kappa = 0.05, 0.02, 0.05
     d = torch.tensor([-0.01, 0.0, 0.01, 0.02, 0.04, 0.06, 0.5])

@@ -25,6 +25,113 @@ def test_time_limit_bootstraps_only_where_time_is_not_observed(time_in_obs):
     assert ch["next_obs"][9, 0] == 10.0                                # o_{t+H} clipped to the last observation
 
 
+def test_chunks_pad_with_the_last_action_and_clip_the_next_observation():
+    """Distinct actions: chunk t holds a_t .. a_{t+H-1}, the rows past the episode's end repeat its last action
+    a_{L-1}, and o_{t+H} is o_min(t+H, L), the last observation once the chunk reaches the end."""
+    L, H = 7, 4
+    e = _episode(L, success=True)
+    e["actions"] = np.stack([np.arange(L) + 1.0, -10.0 * (np.arange(L) + 1)], 1).astype(np.float32)
+    e["obs"] = np.stack([np.arange(L + 1) * 2.0, np.arange(L + 1) ** 2, -np.arange(L + 1.0)], 1).astype(np.float32)
+    e["stage"], e["progress"] = np.arange(L + 1), np.linspace(0, 1, L + 1).astype(np.float32)
+    ch = chunk_episodes([e], H)
+    assert ch["actions"].shape == (L, H, 2)
+    for t in range(L):
+        for k in range(H):
+            expected = e["actions"][t + k] if t + k < L else e["actions"][L - 1]
+            np.testing.assert_array_equal(ch["actions"][t, k], expected)
+        np.testing.assert_array_equal(ch["obs"][t], e["obs"][t])
+        np.testing.assert_array_equal(ch["next_obs"][t], e["obs"][min(t + H, L)])
+        assert ch["z_next"][t] == min(t + H, L) and ch["phi_next"][t] == e["progress"][min(t + H, L)]
+    np.testing.assert_array_equal(ch["actions"][L - 1], np.repeat(e["actions"][L - 1:], H, 0))    # all padding
+    np.testing.assert_array_equal(ch["next_obs"][L - H:], np.repeat(e["obs"][L:], H, 0))
+
+
+class StubSARM:
+    """A reward model with known predictions: z(o) = round(o_0) mod 3, phi(o) = sigmoid(o_1) (unlike the
+    chunks' privileged labels, which _episode sets to 0)."""
+
+    def predict(self, obs):
+        obs = torch.as_tensor(obs)
+        return torch.round(obs[:, 0]).long() % 3, torch.sigmoid(obs[:, 1])
+
+
+def _stub_episode(L, seed, success, unstable=False):
+    rng = np.random.default_rng(seed)
+    e = _episode(L, success)
+    e["obs"] = rng.normal(0, 2, (L + 1, 3)).astype(np.float32)
+    e["actions"] = rng.uniform(-2, 3, (L, 2)).astype(np.float32)
+    e["unstable"] = unstable
+    return e
+
+
+def test_label_rewards_with_a_sarm_is_eq_chunkreward_of_its_predictions():
+    from data import label_rewards
+    from sarm import RewardConfig, chunk_reward
+    ch = chunk_episodes([_stub_episode(9, 0, True), _stub_episode(6, 1, False)], H=3)
+    sarm, rcfg = StubSARM(), RewardConfig()
+    z, phi = (x.numpy() for x in sarm.predict(ch["obs"]))
+    zn, phin = (x.numpy() for x in sarm.predict(ch["next_obs"]))
+    assert (zn > z).any() and (zn <= z).any() and ch["success"].any() and ch["failed"].any()
+    lab = label_rewards(ch, sarm, rcfg)
+    r, _ = chunk_reward(phi, phin, z, zn, ch["success"], ch["failed"], rcfg)
+    np.testing.assert_allclose(lab["r"], r, rtol=1e-6)
+    np.testing.assert_allclose(lab["phi"], phi)
+    np.testing.assert_allclose(lab["phi_next"], phin)
+    # by hand, term by term: progress + beta_stage * 1[z' > z] + r_success / r_fail where the episode ended
+    hand = phin - phi + 1.0 * (zn > z) + 5.0 * ch["success"] - 1.0 * ch["failed"]
+    np.testing.assert_allclose(lab["r"], hand, rtol=1e-5, atol=1e-6)
+    oracle = label_rewards(ch, sarm, rcfg, oracle=True)                 # the privileged labels differ
+    assert not np.allclose(oracle["r"], lab["r"])
+
+
+def test_add_episodes_drops_unstable_rollouts_and_keeps_the_others():
+    from data import add_episodes, label_rewards, to_tensors
+    from sarm import RewardConfig
+    eps = [_stub_episode(5, 0, True), _stub_episode(6, 1, False, unstable=True), _stub_episode(4, 2, False)]
+    norm = Normalizer.fit(eps)
+    sarm, rcfg, spec = StubSARM(), RewardConfig(), {"time_in_obs": True}
+    buf, m = add_episodes(None, eps, 3, spec, sarm, rcfg, norm, False, "cpu", "test")
+    kept = [eps[0], eps[2]]
+    ch = chunk_episodes(kept, 3, True)
+    expected = to_tensors(ch, label_rewards(ch, sarm, rcfg), norm, "cpu")
+    assert len(buf["s"]) == 5 + 4
+    assert set(buf) == set(expected)
+    for k in expected:
+        torch.testing.assert_close(buf[k], expected[k])
+    z_hat = sarm.predict(np.concatenate([e["obs"] for e in kept]))[0].numpy()
+    assert m["sarm/don_stage_acc"] == pytest.approx(float((z_hat == 0).mean()))    # _episode's stage is 0
+    more, _ = add_episodes(buf, eps[2:], 3, spec, sarm, rcfg, norm, False, "cpu", "test")   # appended
+    assert len(more["s"]) == 9 + 4 and torch.equal(more["s"][:9], buf["s"])
+    same, m2 = add_episodes(buf, eps[1:2], 3, spec, sarm, rcfg, norm, False, "cpu", "test")  # all unstable
+    assert same is buf and m2 == {}
+
+
+def test_normalizer_round_trip_z_scores_and_std_floor():
+    from data import STD_FLOOR
+    rng = np.random.default_rng(0)
+    eps = []
+    for k in range(3):
+        e = _stub_episode(20, k, True)
+        e["obs"][:, 1] = 0.25                                            # a dimension that never moves
+        e["obs"][:, 2] = 5.0 + 1e-4 * rng.standard_normal(21)            # one that barely moves
+        eps.append(e)
+    norm = Normalizer.fit(eps)
+    obs = np.concatenate([e["obs"] for e in eps])
+    act = np.concatenate([e["actions"] for e in eps])
+    z = norm.obs(obs)
+    np.testing.assert_allclose(z[:, 0].mean(), 0.0, atol=1e-5)
+    np.testing.assert_allclose(z[:, 0].std(), 1.0, rtol=1e-4)          # std 2: z-scores of mean 0, std 1
+    np.testing.assert_allclose(norm.obs_std[1:], STD_FLOOR)            # the floor, not 0 or 1e-4
+    np.testing.assert_allclose(z[:, 1], 0.0, atol=1e-6)
+    assert np.abs(z[:, 2]).max() < 0.1                                  # 1e-4 wobble stays a small z-score
+    a01 = norm.act(act)
+    np.testing.assert_allclose(a01.min(0), -1.0, atol=1e-6)
+    np.testing.assert_allclose(a01.max(0), 1.0, atol=1e-6)
+    np.testing.assert_allclose(norm.unact(a01), act, atol=1e-5)
+    a = rng.uniform(-1, 1, (7, 2))
+    np.testing.assert_allclose(norm.act(norm.unact(a)), a, atol=1e-6)
+
+
 def test_stage_recovered():
     e = lambda stages, d: {"stage": np.array(stages), "disturb_step": d}
     assert stage_recovered(e([0, 1, 2, 3, 2, 2, 3, 3], d=4))          # 3 undone at step 4, reached again

@@ -43,7 +43,7 @@ class FixedQ(nn.Module):
         return (3 * sa[:, 0] + sa[:, 2]).unsqueeze(-1)
 
 
-def test_value_lies_between_mean_and_max_of_q_for_tau_above_half():
+def test_value_is_the_tau_expectile_of_q_above_its_mean():
     torch.manual_seed(0)
     head = ValueHead(2, 1, IQLConfig(hidden=64, layers=2))
     head.q1_target, head.q2_target = FixedQ(), FixedQ()
@@ -61,6 +61,12 @@ def test_value_lies_between_mean_and_max_of_q_for_tau_above_half():
         V = head.value(states)
         Q = torch.stack([FixedQ()(torch.cat([st.expand(len(acts), 2), acts.unsqueeze(-1)], -1)).squeeze(-1)
                          for st in states])
+    # V(s) is the tau-expectile of Q(s, .) over the dataset actions: 3 s_0 + 0.1625 here (by hand: 0.7 * (0.259375
+    # + 0.8375) = 0.3 * (7 * 0.1625 + 1.421875)).  The tolerance is well inside the gaps to the neighbouring
+    # expectiles (tau 0.65: -0.048, tau 0.75: +0.056; tau 0.5, the mean: -0.16)
+    e = torch.tensor([expectile_by_bisection(q.double().numpy(), 0.7) for q in Q], dtype=V.dtype)
+    torch.testing.assert_close(e, 3 * states[:, 0] + 0.1625, rtol=0, atol=1e-6)
+    assert (V - e).abs().max() < 1e-3, (V, e)
     assert torch.all(V > Q.mean(1) + 0.05) and torch.all(V < Q.max(1).values)
 
 
@@ -132,3 +138,90 @@ def test_critic_dropout_acts_in_the_critic_losses_only():
         train.update(agent, b, plain_cfg, 1, diagnostics=False)
     assert torch.equal(plain.head.q1[0].weight, twin.head.q1[0].weight)
     assert train.iql_cfg(cfg).dropout == 0.5 and train.iql_cfg(plain_cfg).dropout == 0
+
+
+class LinearQ(nn.Module):
+    """Q(s, a) = [s, a] . w + b with fixed w, b: a known critic whose action gradient is w's action part."""
+
+    def __init__(self, w, b=0.0):
+        super().__init__()
+        self.register_buffer("w", w)
+        self.b = b
+
+    def forward(self, sa):
+        return (sa @ self.w + self.b).unsqueeze(-1)
+
+
+class MinQ(nn.Module):
+    """min(Q_a, Q_b) as one network: a head with this as both twins has the same min_i Q_i as (Q_a, Q_b)."""
+
+    def __init__(self, qa, qb):
+        super().__init__()
+        self.qa, self.qb = qa, qb
+
+    def forward(self, sa):
+        return torch.minimum(self.qa(sa), self.qb(sa))
+
+
+def _twin_head(S, C, seed):
+    """A value head whose online twins and target twins are four different linear critics, each pair crossing
+    inside the batch (so the per-sample minimum takes each twin somewhere)."""
+    g = torch.Generator().manual_seed(seed)
+    head = ValueHead(S, C, IQLConfig(hidden=16, layers=2))
+    w = [torch.randn(S + C, generator=g) for _ in range(4)]
+    head.q1, head.q2 = LinearQ(w[0], 0.3), LinearQ(w[1], -0.2)
+    head.q1_target, head.q2_target = LinearQ(w[2], 0.1), LinearQ(w[3])
+    return head, w
+
+
+def test_twin_minimum_is_per_sample_in_q_min_value_loss_and_the_actor_gradient():
+    """Two different critics: q_min, the target minimum in Eq. (vloss) and g = grad_a min_i Q_i (Eq. qgrad) each
+    take, sample by sample, the smaller twin; a max, or Q_1 alone, fails."""
+    from flowdpg import q_gradient
+    S, C, Bt = 3, 4, 32
+    head, w = _twin_head(S, C, seed=0)
+    g = torch.Generator().manual_seed(1)
+    s, a = torch.randn(Bt, S, generator=g), torch.randn(Bt, C, generator=g)
+    sa = torch.cat([s, a], -1)
+    q1, q2, q1t, q2t = sa @ w[0] + 0.3, sa @ w[1] - 0.2, sa @ w[2] + 0.1, sa @ w[3]
+    first, first_t = q1 < q2, q1t < q2t
+    assert 0 < first.sum() < Bt and 0 < first_t.sum() < Bt                 # the minimum switches twins
+    torch.testing.assert_close(head.q_min(s, a), torch.where(first, q1, q2))
+    torch.testing.assert_close(head.q_min(s, a, target=True), torch.where(first_t, q1t, q2t))
+    # Eq. (vloss): expectile regression on the target twins' minimum
+    u = torch.where(first_t, q1t, q2t) - head.value(s)
+    expected = (torch.abs(0.7 - (u < 0).float()) * u ** 2).mean()
+    torch.testing.assert_close(value_loss(head, s, a, 0.7), expected)
+    # Eq. (qgrad) through q_fn = head.q_min: each sample's gradient is its smaller twin's action weights
+    grad = q_gradient(lambda s_, a_: head.q_min(s_, a_), s, a.view(Bt, 2, 2))
+    torch.testing.assert_close(grad.flatten(1), torch.where(first[:, None], w[0][S:], w[1][S:]).expand(Bt, C))
+
+
+def test_actor_step_uses_the_twin_minimum():
+    """train.actor_step's g comes from min_i Q_i: an agent with twins (Q_a, Q_b) takes the same step as one whose
+    twins are both min(Q_a, Q_b), and not the step of one whose twins are both Q_a."""
+    cfg, _ = train.parse_args(["--env", "toy", "--n-warmup", "0", "--critic-hidden", "16", "--batch-size", "16"])
+    torch.manual_seed(0)
+    base = train.make_agent(cfg, 5, 2, "flowdpg")
+    head, _ = _twin_head(5, cfg.horizon * 2, seed=2)
+    g = torch.Generator().manual_seed(3)
+    b = {"s": torch.randn(16, 5, generator=g), "a": torch.rand(16, cfg.horizon, 2, generator=g) * 2 - 1}
+    with torch.no_grad():
+        for p in base.actor.parameters():                   # off the zero init, so a_hat spreads and g matters
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    sa = torch.cat([b["s"], b["a"].flatten(1)], -1)
+    first = head.q1(sa) < head.q2(sa)
+    assert 0 < first.sum() < 16
+
+    def step(q1, q2):
+        agent = copy.deepcopy(base)
+        agent.head.q1, agent.head.q2 = copy.deepcopy(q1), copy.deepcopy(q2)
+        torch.manual_seed(4)
+        train.actor_step(agent, b, cfg, 1, diagnostics=False)
+        return torch.cat([p.detach().flatten() for p in agent.actor.parameters()])
+
+    twins = step(head.q1, head.q2)
+    m = MinQ(head.q1, head.q2)
+    torch.testing.assert_close(twins, step(m, m))
+    assert not torch.allclose(twins, step(head.q1, head.q1))
+    assert not torch.allclose(twins, step(head.q2, head.q2))

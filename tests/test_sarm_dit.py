@@ -58,6 +58,41 @@ def test_dit_shapes_and_zero_output_at_init():
         DiTConfig(dim=30, heads=4)
 
 
+def test_dit_output_depends_on_t_and_on_s():
+    """With the zero-initialised layers (adaLN-Zero and the output projection) moved off zero, v changes when t
+    alone changes and when s alone changes, in every sample, through the blocks as well as the final layer."""
+    torch.manual_seed(3)
+    v = VelocityField(CFG)
+    zero_init = [*(b.adaLN_modulation[-1] for b in v.blocks), v.final.adaLN_modulation[-1], v.final.linear]
+    with torch.no_grad():
+        for m in zero_init:
+            for p in m.parameters():
+                p.normal_(0.0, 0.2)
+    g = torch.Generator().manual_seed(0)
+    x, s, s2 = torch.randn(5, 6, 3, generator=g), torch.randn(5, 4, generator=g), torch.randn(5, 4, generator=g)
+    t, t2 = torch.full((5,), 0.2), torch.full((5,), 0.7)
+    with torch.no_grad():
+        out = v(x, t, s)
+        diff = lambda y: (y - out).flatten(1).abs().max(1).values.tolist()      # per sample
+        torch.testing.assert_close(v(x, t, s), out, rtol=0, atol=0)
+        for what, y in (("t", v(x, t2, s)), ("s", v(x, t, s2)), ("x_t", v(x + 0.5, t, s))):
+            assert min(diff(y)) > 1e-2, f"v does not change with {what} alone: {diff(y)}"
+        # per sample: changing sample 0's t or s leaves the others' outputs untouched
+        t3, s3 = t.clone(), s.clone()
+        t3[0], s3[0] = 0.9, s2[0]
+        for what, y in (("t", v(x, t3, s)), ("s", v(x, t, s3))):
+            assert diff(y)[0] > 1e-2, f"v_0 does not change with {what}_0: {diff(y)}"
+            torch.testing.assert_close(y[1:], out[1:])
+        # the conditioning reaches the blocks too, not only the final layer: with the final layer's
+        # modulation zeroed again, t and s still change v
+        final_mod = v.final.adaLN_modulation[-1]
+        final_mod.weight.zero_()
+        final_mod.bias.zero_()
+        out = v(x, t, s)
+        for what, y in (("t", v(x, t2, s)), ("s", v(x, t, s2))):
+            assert min(diff(y)) > 1e-2, f"the blocks do not see {what}: {diff(y)}"
+
+
 def test_sampler_deterministic_under_seed_and_is_euler():
     torch.manual_seed(0)
     v = VelocityField(CFG)

@@ -94,6 +94,10 @@ def _cosines(toy_data, trained_v, stage, n_batches=32, batch=32, seed=0):
     return np.array(out)
 
 
+# docs/experiments.md's measurement (seeded, so reproducible): mean +- s.e. over the 32 batches
+CLAIMED_COSINE = {0: (0.791, 0.023), 1: (0.915, 0.012)}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("stage,setting", [(0, "unimodal (key stage)"), (1, "multimodal (gate stage, 2 ways)")])
 def test_flowdpg_direction_agrees_with_bptt_dpg(toy_data, trained_v, stage, setting):
@@ -101,11 +105,65 @@ def test_flowdpg_direction_agrees_with_bptt_dpg(toy_data, trained_v, stage, sett
     sem = c.std(ddof=1) / np.sqrt(len(c))
     print(f"\ncos(FlowDPG update, BPTT-DPG gradient), {setting}: mean {c.mean():+.3f} +- {sem:.3f} (s.e.), "
           f"{len(c)} batches")
+    claimed, claimed_sem = CLAIMED_COSINE[stage]
     assert c.mean() > 3 * sem
+    assert abs(c.mean() - claimed) < 4 * claimed_sem, (c.mean(), claimed, claimed_sem)
 
 
-@pytest.mark.slow
-def test_one_flowdpg_step_raises_analytic_q(toy_data, trained_v):
+class ConstantField(torch.nn.Module):
+    """v_theta(x_t, t, s) = theta for every input: the straight flow x1 = x0 + theta is exact for it."""
+
+    def __init__(self, theta):
+        super().__init__()
+        self.theta = torch.nn.Parameter(theta.clone())
+
+    def forward(self, x_t, t, s):
+        return self.theta.expand_as(x_t)
+
+
+def test_update_direction_cosine_closed_form_for_a_constant_field():
+    """v = theta, x1 = x0 + theta: u_t = v_t = theta, a_hat = x1 = the ODE's output, so with B = 1 the FlowDPG
+    update -Delta^T dv/dtheta = -c g is a positive multiple of the BPTT-DPG gradient -g (cosine 1).  With B > 1
+    the per-sample scales c_b = alpha ||theta|| / (||g_b|| + eps) differ, so the cosine is cos(sum c_b g_b, sum g_b);
+    and for data the field does not fit, the same closed form with g at a_hat for FlowDPG."""
+    gen = torch.Generator().manual_seed(0)
+    H_, A_, S_ = 4, 2, 3
+    theta = torch.randn(H_, A_, generator=gen, dtype=torch.float64)
+    center = torch.randn(H_, A_, generator=gen, dtype=torch.float64)
+    q_fn = lambda s, a: -(a - center).pow(2).flatten(1).sum(-1)              # smooth Q = -||a - c||^2
+    v, cfg = ConstantField(theta), FlowDPGConfig()
+    for B_ in (1, 6):
+        x0 = 1.5 * torch.randn(B_, H_, A_, generator=gen, dtype=torch.float64)
+        t = torch.rand(B_, generator=gen, dtype=torch.float64)
+        s = torch.randn(B_, S_, generator=gen, dtype=torch.float64)
+        cos = update_direction_cosine(v, q_fn, s, x0 + theta, T=5, cfg=cfg, x0=x0, t=t)
+        g = -2 * (x0 + theta - center)                                       # grad_a Q at a_hat = x1
+        c = cfg.alpha * theta.norm() / (g.flatten(1).norm(dim=1) + cfg.eps)
+        expected = torch.nn.functional.cosine_similarity((c.view(-1, 1, 1) * g).sum(0).flatten(),
+                                                         g.sum(0).flatten(), dim=0).item()
+        if B_ == 1:
+            assert cos == pytest.approx(1.0, abs=1e-6)
+        else:
+            assert cos < 1 - 1e-3                                                 # the check can fail
+            assert cos == pytest.approx(expected, abs=1e-9)
+    # data the field does not fit (x1 != x0 + theta): a_hat = x_t + (1 - t) theta is not x1, and FlowDPG's g is
+    # taken at a_hat (Eq. qgrad), BPTT-DPG's at the ODE's output x0 + theta, with c_b = alpha ||x1 - x0|| / ||g_b||
+    x0, x1 = torch.randn(6, H_, A_, generator=gen, dtype=torch.float64), torch.randn(6, H_, A_, generator=gen,
+                                                                                     dtype=torch.float64)
+    t, s = torch.rand(6, generator=gen, dtype=torch.float64), torch.randn(6, S_, generator=gen, dtype=torch.float64)
+    w = (1 - t).view(-1, 1, 1)
+    a_hat = (1 - w) * x1 + w * x0 + w * theta
+    g_hat, g_ode = -2 * (a_hat - center), -2 * (x0 + theta - center)
+    c = cfg.alpha * (x1 - x0).flatten(1).norm(dim=1) / (g_hat.flatten(1).norm(dim=1) + cfg.eps)
+    expected = torch.nn.functional.cosine_similarity((c.view(-1, 1, 1) * g_hat).sum(0).flatten(),
+                                                     g_ode.sum(0).flatten(), dim=0).item()
+    assert update_direction_cosine(v, q_fn, s, x1, T=5, cfg=cfg, x0=x0, t=t) == pytest.approx(expected, abs=1e-9)
+    assert all(p.grad is None for p in v.parameters())
+
+
+def _one_step_mean_q(toy_data, trained_v, lam, flip=False):
+    """Mean analytical Q of ODE samples (fixed x0) before and after one SGD step (lr 0.02) of the actor loss at
+    lam on one seeded batch; flip: the critic handed to the loss is -Q (the true Q is still what is measured)."""
     v = copy.deepcopy(trained_v)
     g = torch.Generator().manual_seed(1)
     idx = torch.randint(len(toy_data["s"]), (256,), generator=g)
@@ -118,10 +176,23 @@ def test_one_flowdpg_step_raises_analytic_q(toy_data, trained_v):
 
     before = mean_q()
     opt = torch.optim.SGD(v.parameters(), lr=0.02)
-    loss, _ = flowdpg_loss(v, q_fn, s, a, 0.5, FlowDPGConfig(), generator=g)
+    loss, _ = flowdpg_loss(v, (lambda s_, a_: -q_fn(s_, a_)) if flip else q_fn, s, a, lam, FlowDPGConfig(),
+                           generator=g)
     opt.zero_grad()
     loss.backward()
     opt.step()
-    after = mean_q()
-    print(f"\nmean analytic Q of ODE samples: {before:.4f} -> {after:.4f}")
-    assert after > before
+    return before, mean_q()
+
+
+@pytest.mark.slow
+def test_one_flowdpg_step_raises_analytic_q(toy_data, trained_v):
+    """One SGD step of the FlowDPG loss raises the mean analytical Q more than the same step of BC (lam = 0, same
+    batch, x0 and t); handed -Q instead, the step lowers the true Q below BC's step."""
+    before, after = _one_step_mean_q(toy_data, trained_v, 0.5)
+    before_bc, after_bc = _one_step_mean_q(toy_data, trained_v, 0.0)
+    _, after_flip = _one_step_mean_q(toy_data, trained_v, 0.5, flip=True)
+    print(f"\nmean analytic Q of ODE samples: {before:.4f} -> FlowDPG {after:.4f}, BC {after_bc:.4f}, "
+          f"FlowDPG on -Q {after_flip:.4f}")
+    assert before_bc == before
+    assert after - before > after_bc - before
+    assert after_flip < after_bc

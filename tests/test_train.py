@@ -36,7 +36,7 @@ def read_metrics(run):
 @pytest.mark.slow
 def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     run = str(tmp_path / "run")
-    results = train.main(WITH_PLOTS + ["--run-dir", run])
+    results = train.main(WITH_PLOTS + ["--log-every", "1", "--run-dir", run])        # every step, for lambda
     assert list(results) == ["BC", "FlowDPG (offline)", "FlowDPG (+online)"]
     for r in results.values():
         assert set(r) == {"stage/key", "stage/gate", "stage/goal", "avg", "success", "return"}
@@ -52,7 +52,9 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     for key in ("actor/loss", "actor/bc", "actor/distill", "actor/cons", "actor/lambda", "actor/proj_err",
                 "actor/q_disc", "critic/q_loss", "critic/v_loss", "diag/cos_flowdpg_bptt"):
         assert any(key in r for r in fd), key
-    assert [r["actor/lambda"] for r in fd][:2] == [pytest.approx(0.5), pytest.approx(0.5)]  # warm-up 5 steps
+    assert [r["step"] for r in fd] == list(range(1, 21))
+    assert [r["actor/lambda"] for r in fd] == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5] + [0.5] * 15)  # warm-up 5
+    assert all(r["actor/lambda"] == 0.0 for r in rows if r["phase"] == "bc_offline")      # BC: lambda 0
     assert all("critic/q_loss" not in r for r in rows if r["phase"] == "bc_offline")        # BC: no critic
     acc = [r["sarm/don_stage_acc"] for r in rows if r["phase"] == "flowdpg_online" and "sarm/don_stage_acc" in r]
     assert acc and all(0.0 <= x <= 1.0 for x in acc)                       # SARM checked on D_on
@@ -499,11 +501,41 @@ def test_async_rollout_worker_delivers_and_is_restarted_when_it_dies(capsys):
 
 
 @pytest.mark.slow
-def test_online_phase_with_async_worker(tmp_path):
-    res = train.main(TINY + ["--async-rollouts", "--run-dir", str(tmp_path / "run")])
-    rows = read_metrics(str(tmp_path / "run"))
+def test_online_phase_with_async_worker(tmp_path, monkeypatch):
+    """--async-rollouts: D_on holds exactly the episodes the worker delivered (the checkpoint's n_eps and on_buf),
+    and each sync (steps 5 and 10) sends the worker the policy's weights of that step, not the offline ones."""
+    polled, synced = [], []
+    poll, sync = rollouts.RolloutWorker.poll, rollouts.RolloutWorker.sync
+
+    def spy_poll(self, *a, **kw):
+        eps = poll(self, *a, **kw)
+        polled.extend(eps)
+        return eps
+
+    def spy_sync(self, actor):
+        synced.append({k: v.detach().clone() for k, v in actor.state_dict().items()})
+        return sync(self, actor)
+    monkeypatch.setattr(rollouts.RolloutWorker, "poll", spy_poll)
+    monkeypatch.setattr(rollouts.RolloutWorker, "sync", spy_sync)
+    run = str(tmp_path / "run")
+    res = train.main(TINY + ["--async-rollouts", "--run-dir", run])
+    rows = read_metrics(run)
     assert "FlowDPG (+online)" in res
     assert [r["step"] for r in rows if r["phase"] == "flowdpg_online"][-1] == 10
+    ck = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
+    offline = torch.load(os.path.join(run, "ckpt_flowdpg_offline.pt"), weights_only=True)["actor"]
+    same = lambda a, b: all(torch.equal(a[k], b[k]) for k in a)
+    assert len(synced) == 2                                              # N_sync 5 of 10 steps
+    assert not same(synced[0], offline) and not same(synced[1], synced[0])
+    assert same(synced[1], ck["actor"]) and same(ck["deployed"], ck["actor"])   # the last sync is at step 10
+    assert not same(ck["deployed"], offline)
+    assert ck["n_eps"] == len(polled) >= 2 and len({e["seed"] for e in polled}) == len(polled)
+    chunks = data.chunk_episodes(polled, 8)                              # TINY's horizon: the toy's 8
+    norm = data.Normalizer(**{k: v.numpy() for k, v in
+                              torch.load(os.path.join(run, "policy_flowdpg_online.pt"),
+                                         weights_only=True)["normalizer"].items()})
+    assert ck["on_buf"]["s"].shape == (len(chunks["obs"]), 5)
+    assert torch.equal(ck["on_buf"]["s"], torch.as_tensor(norm.obs(chunks["obs"]), dtype=torch.float32))
 
 
 @pytest.mark.slow

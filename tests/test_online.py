@@ -1,0 +1,199 @@
+"""The online phase of train.py, each guarantee checked on its own (not against a reference run, which would share
+a bug): the N_sync sync of the deployed policy, lambda carrying on at N_off + k, the online critic warm-up, a
+NaN loss, Ctrl-C with the rollout worker, and a rollout worker that keeps dying."""
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from test_train import ROOT, TINY, children_of, read_metrics, wait_gone
+
+import data
+import rollouts
+import train
+
+
+def clone(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture
+def online_steps(monkeypatch):
+    """Spy on train.update: {online step k: (agent.policy before, agent.policy after, critics before, critics
+    after)}; update's step is N_off + k online (lambda's step), 1..N_off offline (--method flowdpg)."""
+    seen, real = {}, train.update
+
+    def spy(agent, batch, cfg, k, *a, **kw):
+        before = (clone(agent.policy), clone(agent.head))
+        metrics = real(agent, batch, cfg, k, *a, **kw)
+        if k > cfg.n_off:
+            seen[k - cfg.n_off] = (*before, clone(agent.policy), clone(agent.head))
+        return metrics
+    monkeypatch.setattr(train, "update", spy)
+    return seen
+
+
+@pytest.mark.slow
+def test_the_deployed_policy_is_synced_every_n_sync_steps(tmp_path, monkeypatch, online_steps):
+    """In-process rollouts every 5 steps (steps 1, 6, 11), N_sync 5, 12 online steps, an EMA of the weights (the
+    deployed policy is the EMA copy, not the raw actor): the rollouts of step 1 run the offline policy, those of
+    step 6 the policy as of step 5, those of step 11 the policy as of step 10, and the checkpoint's deployed
+    policy is the policy of step 10, not that of step 12."""
+    rolled = []                                                        # the weights each rollout batch ran
+    real = train.make_policy
+
+    def spy(actor, norm, cfg, gen, sampler=None, explore=False):
+        if explore:
+            rolled.append(clone(actor))
+        return real(actor, norm, cfg, gen, sampler, explore)
+    monkeypatch.setattr(train, "make_policy", spy)
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--n-on", "12", "--ema-decay", "0.5", "--run-dir", run])
+    assert sorted(online_steps) == list(range(1, 13))
+    policy_after = {k: v[2] for k, v in online_steps.items()}
+    offline = torch.load(os.path.join(run, "ckpt_flowdpg_offline.pt"), weights_only=True)
+    assert same(online_steps[1][0], offline["ema"]) and not same(offline["ema"], offline["actor"])
+    assert len(rolled) == 3
+    assert same(rolled[0], offline["ema"])
+    assert same(rolled[1], policy_after[5]) and same(rolled[2], policy_after[10])
+    assert not same(rolled[1], rolled[0]) and not same(rolled[2], rolled[1])
+    ck = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
+    assert ck["step"] == 12 and same(ck["ema"], policy_after[12])
+    assert same(ck["deployed"], policy_after[10]) and not same(ck["deployed"], policy_after[12])
+
+
+@pytest.mark.slow
+def test_lambda_carries_on_from_n_off_in_the_online_phase(tmp_path):
+    """N_warmup 40 > N_off 20: offline lambda_k = 0.5 k / 40 (k = 1..20, up to 0.25), online it goes on at
+    N_off + k (0.2625 .. 0.375), and does not start again from 0."""
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--n-warmup", "40", "--log-every", "1", "--run-dir", run])
+    rows = read_metrics(run)
+    for phase, ks in (("flowdpg_offline", range(1, 21)), ("flowdpg_online", range(21, 31))):
+        got = [(r["step"], r["actor/lambda"]) for r in rows if r["phase"] == phase]
+        assert got == [(k - ks[0] + 1, pytest.approx(0.5 * k / 40)) for k in ks], phase
+
+
+@pytest.mark.slow
+def test_critic_warmup_on_updates_the_critics_alone_first(tmp_path, online_steps):
+    """--critic-warmup-on 4: online steps 1-4 change the critics and leave the actor as it was (nothing logged
+    for it); steps 5-10 change both."""
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--critic-warmup-on", "4", "--log-every", "1", "--run-dir", run])
+    assert sorted(online_steps) == list(range(1, 11))
+    for k, (pol0, head0, pol1, head1) in online_steps.items():
+        assert not same(head0, head1), k                                  # the critics train at every step
+        assert same(pol0, pol1) == (k <= 4), k                            # the actor from step 5 on
+    rows = [r for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
+    assert [r["step"] for r in rows] == list(range(1, 11))
+    assert [("actor/loss" in r, "critic/q_loss" in r) for r in rows] == [(False, True)] * 4 + [(True, True)] * 6
+
+
+@pytest.mark.slow
+def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypatch, capsys):
+    """A NaN reward in the mini-batch of online step 7 (checkpoints every 5 steps): the command line stops with
+    one line naming the phase, its step and the metric; the phase's checkpoint still holds step 5, finite, and
+    --resume continues from there to the end."""
+    run = str(tmp_path / "run")
+    argv = TINY + ["--method", "flowdpg", "--ckpt-every", "5", "--run-dir", run]
+    real, calls = train.mixed_batch, []
+
+    def poisoned(off_buf, on_buf, n, ratio, gen):
+        b = real(off_buf, on_buf, n, ratio, gen)
+        if on_buf is not None:                                            # online
+            calls.append(1)
+            if len(calls) == 7:
+                b = dict(b, r=torch.full_like(b["r"], float("nan")))
+        return b
+    monkeypatch.setattr(train, "mixed_batch", poisoned)
+    with pytest.raises(SystemExit) as e:
+        train.run_cli(lambda: train.main(argv))
+    assert e.value.code == ("error: critic/q_loss became nan at flowdpg_online step 7/10; stopping (last "
+                            "checkpoint kept)")
+    ck = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
+    assert ck["step"] == 5 and not ck["done"]
+    for part in ("actor", "head", "deployed"):
+        assert all(torch.isfinite(v).all() for v in ck[part].values()), part
+    monkeypatch.setattr(train, "mixed_batch", real)
+    capsys.readouterr()
+    res = train.main(argv + ["--resume"])
+    assert "[flowdpg_online] resumed at step 5/10" in capsys.readouterr().out
+    assert "FlowDPG (+online)" in res
+    assert torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)["done"]
+    assert [r["step"] for r in read_metrics(run) if r["phase"] == "flowdpg_online"] == [5, 10]
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tmp_path, capsys):
+    """Ctrl-C (SIGINT to the foreground process group, as a terminal sends it) during the online phase with
+    --async-rollouts: the learner exits with its one-line message, the rollout worker is gone, and the online
+    checkpoint is intact: --resume continues from it."""
+    run = str(tmp_path / "run")
+    n_on = 40
+    args = [sys.executable, "train.py", *TINY, "--method", "flowdpg", "--n-on", str(n_on), "--ckpt-every", "5",
+            "--diag-every", "1000", "--async-rollouts", "--run-dir", run]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    ck = os.path.join(run, "ckpt_flowdpg_online.pt")
+    with open(tmp_path / "out.txt", "w+") as log:
+        proc = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True, env=env,
+                                start_new_session=True)               # its own group: the terminal's foreground
+        deadline, step = time.time() + 300, None
+        try:
+            while time.time() < deadline and proc.poll() is None and step is None:
+                try:
+                    st = torch.load(ck, weights_only=True)["step"] if os.path.exists(ck) else 0
+                except Exception:                                     # being replaced right now
+                    st = 0
+                step = st if 0 < st < n_on else None
+                time.sleep(0.02)
+            assert step is not None, f"no online checkpoint mid-phase; exit code {proc.poll()}"
+            children = children_of(proc.pid)
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        log.seek(0)
+        text = log.read()
+    worker = int(text.split("[online] rollout worker started (pid ")[1].split(";")[0])
+    assert worker in children
+    assert proc.returncode == 1, text[-2000:]
+    assert text.rstrip().endswith("interrupted: the last checkpoint is kept; rerun with --resume to continue")
+    assert "Traceback" not in text, text[-3000:]
+    assert wait_gone(children, timeout=15) == []                       # the worker (and any helper) ended too
+    kept = torch.load(ck, weights_only=True)                             # intact: loadable, mid-phase
+    assert kept["phase"] == "flowdpg_online" and step <= kept["step"] < n_on and not kept["done"]
+    assert kept["n_eps"] > 0 and len(kept["on_buf"]["s"]) > 0
+    capsys.readouterr()
+    assert "FlowDPG (+online)" in train.main(args[2:] + ["--resume"])     # in process: no second python start
+    assert f"[flowdpg_online] resumed at step {kept['step']}/{n_on}" in capsys.readouterr().out
+    final = torch.load(ck, weights_only=True)
+    assert final["done"] and final["step"] == n_on and final["n_eps"] >= kept["n_eps"]
+
+
+@pytest.mark.slow
+def test_a_rollout_worker_that_keeps_dying_is_a_clear_error_not_a_hang(capsys):
+    """A worker that dies at every start (here: an env it cannot build) is restarted max_restarts times, then
+    poll raises an error that says so, long before its own timeout; stop() then returns at once."""
+    cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "1"])
+    norm = data.Normalizer.fit(data.ENVS["toy"]("standard")["demos"](2, 0, "data"))
+    actor = train.make_agent(cfg, 5, 2, "flowdpg").actor
+    w = rollouts.RolloutWorker(dataclasses.replace(cfg, env="no-such-env"), norm, actor, seed0=0, max_restarts=1)
+    t0 = time.time()
+    try:
+        with pytest.raises(RuntimeError, match=r"^rollout worker died 2 times \(exit code 1\); stopping$"):
+            w.poll(block=True, timeout=60)
+        assert time.time() - t0 < 50 and w.restarts == 1 and not w.proc.is_alive()
+        assert capsys.readouterr().out.count("rollout worker died (exit code 1); restart 1/1") == 1
+    finally:
+        w.stop()
+    assert not w.proc.is_alive()
