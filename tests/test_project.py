@@ -47,9 +47,14 @@ def test_tables_are_printed_from_their_numbers():
         res = results.load(os.path.basename(path)[:-len(".json")])
         if res["data"] is None:                                  # a printout (a benchmark), not a table
             continue
-        if "seeds" not in res["data"]:                           # one run: results.json, {row: results}
+        if "seeds" not in res["data"]:       # one run: results.json {row: results}, disturbance.json {family: ...}
             for name, r in res["data"].items():
-                assert f"| {name} |" in res["text"] and f"| {100 * r['success']:.0f}% |" in res["text"], (path, name)
+                if "success" in r:
+                    row = f"| {name} |"
+                    assert row in res["text"] and f"| {100 * r['success']:.0f}% |" in res["text"], (path, name)
+                else:
+                    for cell in r.values():
+                        assert f"({cell['n_recovered']}/{cell['n_fired']})" in res["text"] or not cell["n_fired"], path
             checked += 1
             continue
         per_seed, seeds = res["data"]["results"], res["data"]["seeds"]

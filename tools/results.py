@@ -87,7 +87,11 @@ def write_all():
         f.write("\n".join(doc))
     readme = os.path.join(ROOT, "README.md")
     text = open(readme).read()
-    new = BLOCK.sub(lambda m: m.group(1) + render(load(m["name"])) + m.group(4), text)
+    missing = [n for n in readme_blocks(text) if not os.path.exists(os.path.join(RESULTS, f"{n}.json"))]
+    for n in missing:
+        print(f"results: README block {n} has no results/{n}.json yet; left as it is")
+    new = BLOCK.sub(lambda m: m.group(0) if m["name"] in missing else m.group(1) + render(load(m["name"])) + m.group(4),
+                    text)
     with open(readme, "w") as f:
         f.write(new)
     print(f"results: docs/results.md ({len(names)} tables) and {len(readme_blocks(new))} README blocks written")
