@@ -41,6 +41,10 @@ def parse_args(argv=None):
     for name in ("episodes", "trials"):
         if getattr(args, name, None) is not None and getattr(args, name) < 1:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
+    if args.what == "policy" and not os.path.isfile(args.path):
+        p.error(f"{args.path} not found: pass a saved policy_<phase>.pt of a finished run")
+    if args.what == "disturbances" and not os.path.isdir(args.run):
+        p.error(f"{args.run} is not a run folder")
     return args
 
 

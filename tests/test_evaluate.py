@@ -180,3 +180,15 @@ def test_tables_print_mean_and_sample_std_over_seeds_and_the_paired_differences(
     saved = json.load(open(os.path.join(base, "table_main.json")))
     assert saved["seeds"] == [0, 1] and saved["results"][1]["FlowDPG (+online)"] == per_run[(1, "critic_gradient")][
         "FlowDPG (+online)"]
+
+
+@pytest.mark.parametrize("argv,msg", [(["policy", "no/such/policy_x.pt"], "no/such/policy_x.pt not found"),
+                                      (["disturbances", "no/such/run"], "no/such/run is not a run folder"),
+                                      (["policy", "p.pt", "--episodes", "0"], "--episodes must be positive"),
+                                      (["replay"], "invalid choice: 'replay'")])
+def test_bad_evaluate_input_gets_one_line_message(argv, msg, capsys):
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and msg in err, err
