@@ -137,7 +137,7 @@ def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tm
     --async-rollouts: the learner exits with its one-line message, the rollout worker is gone, and the online
     checkpoint is intact: --resume continues from it."""
     run = str(tmp_path / "run")
-    n_on = 40
+    n_on = 400                      # long enough that the signal lands mid-phase on a fast, idle machine too
     args = [sys.executable, "train.py", *TINY, "--method", "flowdpg", "--n-on", str(n_on), "--ckpt-every", "5",
             "--diag-every", "1000", "--async-rollouts", "--run-dir", run]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -152,7 +152,7 @@ def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tm
                     st = torch.load(ck, weights_only=True)["step"] if os.path.exists(ck) else 0
                 except Exception:                                     # being replaced right now
                     st = 0
-                step = st if 0 < st < n_on else None
+                step = st if 0 < st <= n_on // 4 else None
                 time.sleep(0.02)
             assert step is not None, f"no online checkpoint mid-phase; exit code {proc.poll()}"
             children = children_of(proc.pid)
