@@ -9,12 +9,12 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+from test_train import alive, children_of, poll_until, wait_gone
 
 pytestmark = pytest.mark.slow      # every test here starts processes (gloo ranks, torchrun)
 
@@ -233,41 +233,6 @@ SMALL = ["--env", "toy", "--method", "flowdpg", "--n-off", "100", "--n-on", "40"
          "20", "--rollout-every", "10", "--rollout-episodes", "2", "--batch-size", "16", "--no-plots"]
 
 
-def children_of(pid):
-    """PIDs of the live (not zombie) processes whose parent is pid, from /proc."""
-    out = []
-    for d in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            stat = open(f"/proc/{d}/stat").read()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append(int(d))
-    return out
-
-
-def alive(pids):
-    """Those of pids still running (zombies count as gone)."""
-    out = []
-    for p in pids:
-        try:
-            stat = open(f"/proc/{p}/stat").read()
-        except OSError:
-            continue
-        if stat[stat.rindex(")") + 2] != "Z":
-            out.append(p)
-    return out
-
-
-def wait_gone(pids, timeout):
-    """The pids still running after up to timeout seconds."""
-    deadline = time.time() + timeout
-    while alive(pids) and time.time() < deadline:
-        time.sleep(0.05)
-    return alive(pids)
-
-
 def kill_all(pids):
     for p in alive(pids):
         os.kill(p, signal.SIGKILL)
@@ -281,17 +246,9 @@ def start_torchrun(args, log):
 
 
 def wait_for_ranks(proc, ready, log, timeout=120):
-    """The PIDs of torchrun's 2 ranks once ready() holds (polled every 10 ms; an exception counts as not yet)."""
-    deadline = time.time() + timeout
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            hit = ready()
-        except Exception:                        # a checkpoint being replaced right now
-            hit = False
-        ranks = children_of(proc.pid)
-        if hit and len(ranks) == 2:
-            return ranks
-        time.sleep(0.01)
+    """The PIDs of torchrun's 2 ranks once ready() holds."""
+    if poll_until(proc, lambda: ready() and len(children_of(proc.pid)) == 2, timeout):
+        return children_of(proc.pid)
     proc.kill()
     log.seek(0)
     raise AssertionError(f"torchrun never got ready: exit code {proc.poll()}: {log.read()[-2000:]}")

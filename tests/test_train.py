@@ -574,15 +574,39 @@ def children_of(pid):
     return out
 
 
+def alive(pids):
+    """Those of pids still running (zombies count as gone)."""
+    out = []
+    for p in pids:
+        try:
+            stat = open(f"/proc/{p}/stat").read()
+        except OSError:
+            continue
+        if stat[stat.rindex(")") + 2] != "Z":
+            out.append(p)
+    return out
+
+
 def wait_gone(pids, timeout=15):
     """The pids that are still alive (not zombies) after up to timeout seconds."""
     deadline = time.time() + timeout
-    while True:
-        alive = [p for p in pids
-                 if os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().split(") ")[1][0] != "Z"]
-        if not alive or time.time() > deadline:
-            return alive
-        time.sleep(0.1)
+    while alive(pids) and time.time() < deadline:
+        time.sleep(0.05)
+    return alive(pids)
+
+
+def poll_until(proc, cond, timeout=300):
+    """True as soon as cond() holds, polled every 10 ms (an exception counts as not yet: a checkpoint being
+    replaced right now); False once proc has ended or the time is up."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if cond():
+                return True
+        except Exception:
+            pass
+        time.sleep(0.01)
+    return False
 
 
 def _kill_when(proc, ck, lo, hi, log, timeout=600):
@@ -644,18 +668,11 @@ def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
 
 
 def _kill_at(proc, cond, what, timeout=300):
-    """SIGKILL proc as soon as cond() holds (polled every 10 ms)."""
-    deadline = time.time() + timeout
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            hit = cond()
-        except Exception:                        # a checkpoint being replaced right now
-            hit = False
-        if hit:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            return
-        time.sleep(0.01)
+    """SIGKILL proc as soon as cond() holds."""
+    if poll_until(proc, cond, timeout):
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        return
     proc.kill()
     raise AssertionError(f"never killed {what}: exit code {proc.poll()}")
 
