@@ -143,8 +143,10 @@ def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tm
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     ck = os.path.join(run, "ckpt_flowdpg_online.pt")
     with open(tmp_path / "out.txt", "w+") as log:
+        # its own group, as a terminal's foreground job; SIGINT at its default even where this test runs with it
+        # ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python then keeps it)
         proc = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True, env=env,
-                                start_new_session=True)               # its own group: the terminal's foreground
+                                start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline, step = time.time() + 300, None
         try:
             while time.time() < deadline and proc.poll() is None and step is None:
