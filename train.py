@@ -187,11 +187,11 @@ def ema_step(agent, cfg):
             torch._foreach_lerp_(list(agent.ema.parameters()), list(agent.actor.parameters()), 1 - cfg.ema_decay)
 
 
-def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True, where=None):
+def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True):
     """One learner step k (Algorithm alg:main, lines 5-14): actor, then critics and V, then EMA targets.
     diagnostics=False skips the logged-only extras (Q-discrepancy, V and min-Q means); actor=False updates
-    the critics only (the online critic warm-up).  where: the phase and its step, for the message of a
-    non-finite metric (online, k is lambda's step N_off + k, not the phase's)."""
+    the critics only (the online critic warm-up).  A non-finite metric raises FloatingPointError naming it;
+    train_phase adds the phase and its step."""
     metrics = actor_step(agent, batch, cfg, k, diagnostics) if actor else {}
     # ---- critics: Eqs. (vloss), (qloss); BC has no critic
     if agent.method != "bc":
@@ -211,8 +211,7 @@ def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True, where=None
                                 "critic/q_min_mean": agent.head.q_min(batch["s"], batch["a"]).mean().item()})
     for key, val in metrics.items():
         if not np.isfinite(val):
-            raise FloatingPointError(f"{key} became {val} at {where or f'{agent.method} step {k}'}; stopping (last "
-                                     "checkpoint kept)")
+            raise FloatingPointError(f"{key} became {val}")
     return metrics
 
 
@@ -381,9 +380,11 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                 opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, n_steps, online)
             agent.actor.train()
             log_step = k % cfg.log_every == 0 or k == n_steps
-            metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0), diagnostics=log_step,
-                             actor=not (online and k <= cfg.critic_warmup_on),     # online, lambda goes on at N_off + k
-                             where=f"{name} step {k}/{n_steps}")
+            try:                                                # online, lambda goes on at N_off + k
+                metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0), diagnostics=log_step,
+                                 actor=not (online and k <= cfg.critic_warmup_on))
+            except FloatingPointError as e:
+                raise FloatingPointError(f"{e} at {name} step {k}/{n_steps}; stopping (last checkpoint kept)") from None
             if log_step:
                 metrics = distributed.mean_metrics(metrics)     # the global batch's losses (no-op in one process)
             metrics["actor/lr"] = agent.opt_actor.param_groups[0]["lr"]
