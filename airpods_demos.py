@@ -15,7 +15,7 @@ Dataset format (`generate_dataset` / `load_dataset`), one .npz (+ a .json copy o
   (`replay_episode`) reproduces it and can be rendered.
 
 CLI:  python airpods_demos.py generate --episodes 100 --out data/airpods_demos.npz   (about 1 min on 1 core)
-      python airpods_demos.py demo-table --seeds 50           per-stage success of the demonstrator
+      python airpods_demos.py demo-table --seeds 50 --task easy   per operator: success, duration, attempts
       python airpods_demos.py disturbance-table --seeds 50    demonstrator under each disturbance
       python airpods_demos.py clearance-sweep                 insertion vs systematic slot error
       python airpods_demos.py media --out demo.gif            GIF + contact sheet of one demonstration
@@ -38,7 +38,17 @@ from airpods_env import (ACTION_DIM, CONTROL_HZ, DISTURBANCES, DPOS_SCALE, DYAW_
                          OBS_LAYOUT, PHYSICS_DT, STAGE_NAMES, SUBSTEPS, TASKS, AirPodsEnv, Task)
 import mujoco  # noqa: E402
 
-from airpods_scripted import DemoNoise, clearance_sweep, demo_table, disturbance_table, format_demo_table, run_demo
+from airpods_scripted import (
+    DEMONSTRATORS,
+    OPERATORS,
+    DemoNoise,
+    clearance_sweep,
+    demo_table,
+    disturbance_table,
+    draw_operator,
+    format_demo_table,
+    run_demo,
+)
 
 # ----------------------------------------------------------------------------------------------------
 # Datasets
@@ -51,34 +61,45 @@ _EP_KEYS = {"episode_seeds": np.int64, "episode_lengths": np.int32, "episode_suc
             "episode_max_stage": np.int8}
 
 
-def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int, task: Task = Task()) -> dict:
+def dataset_metadata(noise: DemoNoise, n_episodes: int, seed0: int, task: Task = Task(), demonstrators="expert",
+                     mix=(1.0, 1.0, 1.0)) -> dict:
     return {"format": DATASET_FORMAT, "obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "obs_layout": OBS_LAYOUT,
             "action_layout": "per arm [left, right]: dx, dy, dz, dyaw, gripper(>0 close)",
             "dpos_scale_m": DPOS_SCALE, "dyaw_scale_rad": DYAW_SCALE, "control_hz": CONTROL_HZ,
             "substeps": SUBSTEPS, "physics_dt": PHYSICS_DT, "max_steps": MAX_STEPS, "clearance_m": task.clearance,
             "task": dataclasses.asdict(task),
             "stage_names": list(STAGE_NAMES), "noise": dataclasses.asdict(noise), "n_episodes": n_episodes,
+            "demonstrators": demonstrators,
+            "operators": {k: dataclasses.asdict(o) for k, o in OPERATORS.items()} if demonstrators == "mixed" else {},
+            "operator_mix": list(mix) if demonstrators == "mixed" else [],
             "seed0": seed0, "mujoco_version": mujoco.__version__}
 
 
 def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoNoise | None = None,
-                     verbose: bool = True, task="standard", disturbed: int = 0) -> dict:
+                     verbose: bool = True, task="standard", disturbed: int = 0, demonstrators: str = "expert",
+                     mix=(1.0, 1.0, 1.0)) -> dict:
     """Roll out `episodes` scripted demonstrations (seeds seed0 .. seed0+episodes-1) and write `out` (.npz)
     plus `out` with .json suffix (metadata). All episodes are kept, failed ones too (episode_success).
     disturbed > 0 appends that many more (seeds continuing), each under one disturbance family in turn
     (DISTURBANCES), from which the demonstrator, which sees the state, recovers; the metadata's
-    "episode_disturbances" names each episode's family (None: undisturbed), so that replays reproduce it."""
+    "episode_disturbances" names each episode's family (None: undisturbed), so that replays reproduce it.
+    demonstrators "mixed": each episode by an operator drawn from OPERATORS with weights `mix` (better, okay,
+    worse), named per episode in the metadata's "episode_operators"; "expert": the one proficient demonstrator."""
     noise = DemoNoise() if noise is None else noise
+    if demonstrators not in DEMONSTRATORS:
+        raise ValueError(f"demonstrators must be one of {DEMONSTRATORS}, got {demonstrators!r}")
     if episodes <= 0 or disturbed < 0:
         raise ValueError(f"episodes must be positive and disturbed >= 0, got {episodes} and {disturbed}")
     families = [None] * episodes + [DISTURBANCES[i % len(DISTURBANCES)] for i in range(disturbed)]
     envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}   # None: the undisturbed env
     cols = {k: [] for k in _STEP_KEYS}
     ep_cols = {k: [] for k in _EP_KEYS}
-    n_fired, t0 = 0, time.time()
+    n_fired, t0, ops = 0, time.time(), []
     for e, fam in enumerate(families):
         seed = seed0 + e
-        r = run_demo(envs[fam], seed, noise)
+        op = draw_operator(seed, mix) if demonstrators == "mixed" else None
+        r = run_demo(envs[fam], seed, noise, operator=op)
+        ops.append(r["operator"])
         n_fired += r["disturbance_fired"]
         n = len(r["actions"])
         cols["obs"].append(r["obs"])
@@ -105,10 +126,10 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
     arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in ep_cols.items()})
-    meta = dataset_metadata(noise, len(families), seed0, envs[None].task)
+    meta = dataset_metadata(noise, len(families), seed0, envs[None].task, demonstrators, mix)
     meta.update(n_steps=int(len(arrays["actions"])), success_rate=float(np.mean(arrays["episode_success"])),
                 generation_seconds=round(time.time() - t0, 1), n_disturbed=disturbed,
-                n_disturbance_fired=int(n_fired), episode_disturbances=families)
+                n_disturbance_fired=int(n_fired), episode_disturbances=families, episode_operators=ops)
     arrays["meta_json"] = np.array(json.dumps(meta))
     d = os.path.dirname(os.path.abspath(out))
     os.makedirs(d, exist_ok=True)
@@ -358,10 +379,16 @@ def main(argv=None):
     g.add_argument("--disturbed", type=int, default=0,
                    help="this many more episodes, each under one disturbance family in turn, recovered by the "
                         "demonstrator")
-    t = sub.add_parser("demo-table", help="per-stage success of the scripted demonstrator")
+    g.add_argument("--demonstrators", choices=DEMONSTRATORS, default="expert",
+                   help="expert: one proficient demonstrator; mixed: operators of three proficiencies")
+    g.add_argument("--mix", type=float, nargs=3, default=(1.0, 1.0, 1.0), metavar=("BETTER", "OKAY", "WORSE"),
+                   help="with --demonstrators mixed: the operators' weights")
+    t = sub.add_parser("demo-table", help="per-stage success, duration and attempts of the scripted demonstrator")
     t.add_argument("--seeds", type=int, default=50)
     t.add_argument("--seed0", type=int, default=1000)
     t.add_argument("--task", choices=list(TASKS), default="standard", help="difficulty (Task)")
+    t.add_argument("--demonstrators", choices=DEMONSTRATORS, default="mixed",
+                   help="mixed: one row per operator (OPERATORS); expert: the expert with its noise and without")
     me = sub.add_parser("media", help="GIF + contact sheet of one full demonstration")
     me.add_argument("--out", default="demo.gif")
     me.add_argument("--seed", type=int, default=0)
@@ -380,12 +407,13 @@ def main(argv=None):
     if args.cmd == "generate":
         t0 = time.time()
         meta = generate_dataset(args.out, args.episodes, args.seed0, _noise_from_args(args), task=args.task,
-                                disturbed=args.disturbed)
+                                disturbed=args.disturbed, demonstrators=args.demonstrators, mix=tuple(args.mix))
         print(f"wrote {args.out}: {meta['n_steps']} steps, {meta['n_episodes']} episodes ({args.disturbed} disturbed, "
               f"{meta['n_disturbance_fired']} fired), success {meta['success_rate']:.0%}, "
               f"{time.time() - t0:.1f}s")
     elif args.cmd == "demo-table":
-        print(format_demo_table(demo_table(args.seeds, args.seed0, task=args.task)))
+        ops = OPERATORS if args.demonstrators == "mixed" else None
+        print(format_demo_table(demo_table(args.seeds, args.seed0, task=args.task, operators=ops)))
     elif args.cmd == "disturbance-table":
         print(disturbance_table(args.seeds, args.seed0, _noise_from_args(args)))
     elif args.cmd == "clearance-sweep":

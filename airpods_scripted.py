@@ -75,14 +75,71 @@ class DemoNoise:
                    insert_yaw_std=k * d.insert_yaw_std)
 
 
-def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, stats: dict | None = None):
+@dataclass(frozen=True)
+class Operator:
+    """A teleoperator's proficiency, as robomimic's multi-human datasets have operators rated "better", "okay"
+    and "worse". One is drawn per episode (`draw_operator`); within the episode it varies where the critic can
+    see it, so that similar states are followed by better and worse chunks:
+      - a speed factor re-drawn at every sub-task (each grasp, lid sweep, insertion attempt and the placing)
+        from `speed`, which scales the commanded motion (and the steps allowed to reach a waypoint);
+      - hesitations: at any step, with probability `hesitate_p`, the moving arm slows to `hesitate_pace` of its
+        pace for a number of steps drawn from `hesitate_steps`.  It slows and does not stop: a pause in the data
+        (a zero chunk at a state where others move on) teaches a policy that has no memory to stay, and
+        staying keeps it at that state (BC stalled in 80-90 % of its steps on data with pauses:
+        docs/experiments.md);
+      - approach precision: DemoNoise's perception errors (grasp point, slot position and yaw) times `precision`;
+      - misaligned approaches: with probability `misalign_p` per insertion attempt the slot is aimed
+        `misalign_m` off in a random direction (more than the pocket's clearance), so that the pod catches the
+        rim, is backed off and retried.
+    The env's time limit applies, so a slow, hesitant operator can run out of time."""
+    name: str
+    speed: tuple = (1.0, 1.0)
+    hesitate_p: float = 0.0
+    hesitate_steps: tuple = (4, 12)
+    hesitate_pace: float = 0.15
+    precision: float = 1.0
+    misalign_p: float = 0.0
+    misalign_m: float = 0.012
+
+
+# the three proficiencies of the mixed-quality demonstrations (docs/experiments.md: how they were chosen)
+OPERATORS = {
+    "better": Operator("better", speed=(0.75, 1.0), hesitate_p=0.005, precision=0.5, misalign_p=0.05),
+    "okay": Operator("okay", speed=(0.35, 0.75), hesitate_p=0.015, precision=1.0, misalign_p=0.2),
+    "worse": Operator("worse", speed=(0.32, 0.7), hesitate_p=0.03, precision=1.5, misalign_p=0.4),
+}
+DEMONSTRATORS = ("expert", "mixed")   # expert: one proficient operator (DemoNoise alone); mixed: OPERATORS
+
+
+def draw_operator(seed: int, mix: tuple = (1.0, 1.0, 1.0)) -> Operator:
+    """The operator of the episode from reset(seed=seed): OPERATORS drawn with weights `mix` (better, okay, worse)."""
+    w = np.asarray(mix, float)
+    if w.shape != (len(OPERATORS),) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"the operator mix must be {len(OPERATORS)} weights >= 0, not all 0, got {mix}")
+    k = np.random.default_rng([seed, 777]).choice(len(OPERATORS), p=w / w.sum())
+    return list(OPERATORS.values())[k]
+
+
+def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, stats: dict | None = None,
+                operator: Operator | None = None):
     """Generator of actions (10,) for one episode: left arm holds/places the case, right arm does the rest.
     Closed loop on privileged sim state (what a teleoperator sees). Returns when done or after giving up.
-    `stats` (optional dict) is filled with attempt counters: grasp_<obj>, insert_<side>, insert_<side>_ok."""
+    `stats` (optional dict) is filled with attempt counters: grasp_<obj>, insert_<side>, insert_<side>_ok, and,
+    with an operator, hesitations and misaligned (insertion attempts aimed off on purpose).
+    operator None: the expert, whose actions depend on `noise` alone (the same stream as before operators)."""
     L, R = 0, 1
     stats = {} if stats is None else stats
     count = lambda k: stats.__setitem__(k, stats.get(k, 0) + 1)
     grip = [-1.0, -1.0]
+    op = operator
+    pace = [1.0]                                   # the current sub-task's speed factor
+
+    def new_pace():
+        if op is not None:
+            pace[0] = float(rng.uniform(*op.speed))
+
+    def perceive(std):                             # a perception std, times the operator's precision
+        return std * (op.precision if op is not None else 1.0)
 
     def base():
         a = np.zeros(ACTION_DIM)
@@ -90,12 +147,20 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
         return a
 
     def move(arm, target_fn, speed=0.8, tol=0.003, yaw_tol=0.03, max_steps=60):
-        """Drive arm's target toward target_fn() -> (pos, yaw); True when the measured pinch is within tol."""
+        """Drive arm's target toward target_fn() -> (pos, yaw); True when the measured pinch is within tol.
+        An operator moves at speed times its pace (with as many more steps allowed) and may hesitate."""
+        speed, max_steps = speed * pace[0], int(np.ceil(max_steps / pace[0]))
+        slow = 0                                   # steps of hesitation left
         for _ in range(max_steps):
+            if op is not None and op.hesitate_p > 0 and not slow and rng.random() < op.hesitate_p:
+                count("hesitations")
+                slow = int(rng.integers(op.hesitate_steps[0], op.hesitate_steps[1] + 1))
+            v = speed * (op.hesitate_pace if slow else 1.0)
+            slow = max(slow - 1, 0)
             pos, yaw = target_fn()
             a = base()
             o = 5 * arm
-            a[o:o + 3] = np.clip((pos - env._p_cmd[arm]) / DPOS_SCALE, -speed, speed)
+            a[o:o + 3] = np.clip((pos - env._p_cmd[arm]) / DPOS_SCALE, -v, v)
             a[o + 3] = np.clip(wrap(yaw - env._yaw_cmd[arm]) / DYAW_SCALE, -1, 1)
             if noise.action_std > 0:
                 a[o:o + 4] += rng.normal(0.0, noise.action_std, 4)
@@ -120,7 +185,9 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
         """Top-down grasp of obj at site, then lift the pinch to absolute height lift_to."""
         for _ in range(noise.max_retries + 1):
             count(f"grasp_{obj}")
-            err = np.r_[rng.normal(0, noise.grasp_xy_std, 2), 0.0] if noise.grasp_xy_std else np.zeros(3)
+            new_pace()
+            gstd = perceive(noise.grasp_xy_std)
+            err = np.r_[rng.normal(0, gstd, 2), 0.0] if gstd else np.zeros(3)
             body = "case" if obj in ("case", "lid") else obj  # finger axis along the body's y axis
             yaw_fn = lambda: nearest_mod_pi(mat_yaw(env.body_pose(body)[1]), env._yaw_cmd[arm])
             yield from set_grip(arm, -1.0, 1)
@@ -143,6 +210,7 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
 
     def lid_arc(arm, theta_goal, dtheta=0.1):
         """With the tab held, sweep the lid to theta_goal along its arc."""
+        new_pace()
         off = cur(arm)[0] - env.site_pos("lid_tab")
         yaw = env._yaw_cmd[arm]
         th = env.lid_angle()
@@ -170,13 +238,19 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
             if env.held(arm) != pod:
                 return False
             count(f"insert_{side}")
+            new_pace()
             ph, yh = cur(arm)
             pp, Rp = env.body_pose(pod)
             off = rotz(-yh) @ (pp - ph)  # pod centre in the hand-yaw frame
             dyaw = nearest_mod_pi(mat_yaw(env.body_pose("case")[1]), mat_yaw(Rp)) - mat_yaw(Rp)
-            e_xy = rng.normal(0, noise.insert_xy_std, 2) if noise.insert_xy_std else np.zeros(2)
+            xstd, ystd = perceive(noise.insert_xy_std), perceive(noise.insert_yaw_std)
+            e_xy = rng.normal(0, xstd, 2) if xstd else np.zeros(2)
             e_xy = e_xy + rotz(mat_yaw(env.body_pose("case")[1]))[:2, :2] @ np.asarray(noise.insert_bias_xy, float)
-            e_yaw = (rng.normal(0, noise.insert_yaw_std) if noise.insert_yaw_std else 0.0) + noise.insert_bias_yaw
+            if op is not None and op.misalign_p > 0 and rng.random() < op.misalign_p:
+                count("misaligned")
+                th = rng.uniform(0, 2 * np.pi)
+                e_xy = e_xy + op.misalign_m * np.array([np.cos(th), np.sin(th)])
+            e_yaw = (rng.normal(0, ystd) if ystd else 0.0) + noise.insert_bias_yaw
             yaw_t = yh + dyaw + e_yaw
 
             def tgt(dz):
@@ -223,6 +297,7 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
     if not (yield from operate_lid(R, 0.0, lambda: env.lid_angle() < LID_CLOSED_THRESH)):
         return
     # ---- stage 8: left arm places the case on the pad and lets go
+    new_pace()
     pr = cur(R)[0]
     yield from move(R, lambda: (np.r_[pr[:2] + np.array([0, -0.1]), 0.25], env._yaw_cmd[R]), tol=0.02, max_steps=15)
     cp = env.body_pose("case")[0]
@@ -236,14 +311,14 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
 
 
 def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record: bool = True,
-             frame_cb=None) -> dict:
-    """Roll out the scripted demonstrator for one episode from reset(seed=seed).
+             frame_cb=None, operator: Operator | None = None) -> dict:
+    """Roll out the scripted demonstrator (the expert, or `operator`) for one episode from reset(seed=seed).
     Returns dict with arrays obs, actions, rewards, stages, next_stages (if record) and summary fields."""
     noise = DemoNoise() if noise is None else noise
     obs, info = env.reset(seed=seed)
     rng = np.random.default_rng([seed, 12345])
     stats = {}
-    script = demo_script(env, noise, rng, stats)
+    script = demo_script(env, noise, rng, stats, operator)
     O, A, Rw, S, S2 = [], [], [], [], []
     terminated = truncated = False
     if frame_cb:
@@ -265,7 +340,8 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
             break
     out = {"success": bool(info["success"]), "max_stage": int(info["max_stage"]), "steps": int(info["t"]),
            "stage_reached": info["stage_reached"].copy(), "unstable": bool(info["unstable"]),
-           "terminated": bool(terminated), "attempts": stats, "disturbance_fired": bool(info["disturbance_fired"])}
+           "terminated": bool(terminated), "attempts": stats, "disturbance_fired": bool(info["disturbance_fired"]),
+           "operator": operator.name if operator is not None else "expert"}
     if record:
         out.update(obs=np.asarray(O, np.float32).reshape(-1, PROPRIO_DIM if env.obs_mode == "pixels" else OBS_DIM),
                    actions=np.asarray(A, np.float32).reshape(-1, ACTION_DIM),
@@ -277,26 +353,40 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
 # ----------------------------------------------------------------------------------------------------
 # The demonstrator under the evaluation protocol
 # ----------------------------------------------------------------------------------------------------
+ATTEMPT_STAGES = (("grasp case", "grasp_case"), ("lid", "grasp_lid"), ("grasp R", "grasp_pod_R"),
+                  ("insert R", "insert_R"), ("grasp L", "grasp_pod_L"), ("insert L", "insert_L"))
+
+
 def demo_table(seeds: int = 50, seed0: int = 1000, noises: dict | None = None, verbose: bool = True,
-               task="standard") -> dict:
-    """Per-stage success of the scripted demonstrator: fraction of episodes that reached stage k (with retries)."""
-    noises = noises or {"default": DemoNoise(), "off": DemoNoise.off()}
+               task="standard", operators: dict | None = None) -> dict:
+    """The scripted demonstrator under the evaluation protocol, one row per noise setting (`noises`) or per
+    operator (`operators`, e.g. OPERATORS, each with the default noise): the fraction of episodes that reached
+    stage k (retries allowed), the duration in steps, and the attempts per sub-task (grasps, lid grasps,
+    insertions) of the episodes that reached it."""
+    rows = {name: (noise, None) for name, noise in (noises or {}).items()}
+    rows.update({name: (DemoNoise(), op) for name, op in (operators or {}).items()})
+    rows = rows or {"default": (DemoNoise(), None), "off": (DemoNoise.off(), None)}
     env = AirPodsEnv(task=task)
     out = {}
-    for name, noise in noises.items():
+    for name, (noise, op) in rows.items():
         reached, steps, att, t0 = [], [], [], time.time()
         for s in range(seeds):
-            r = run_demo(env, seed0 + s, noise, record=False)
+            r = run_demo(env, seed0 + s, noise, record=False, operator=op)
             reached.append(r["stage_reached"])
             steps.append(r["steps"])
-            att.append(sum(r["attempts"].get(f"insert_{k}", 0) for k in "RL"))
+            att.append(r["attempts"])
             if verbose and (s + 1) % 10 == 0:
-                print(f"[demo-table] noise={name}: {s + 1}/{seeds} seeds, {time.time() - t0:.0f}s", file=sys.stderr,
+                print(f"[demo-table] {name}: {s + 1}/{seeds} seeds, {time.time() - t0:.0f}s", file=sys.stderr,
                       flush=True)
         reached = np.asarray(reached)
+        tries = {label: float(np.mean([a[key] for a in att if a.get(key)] or [np.nan]))
+                 for label, key in ATTEMPT_STAGES}
         out[name] = {"per_stage": reached.mean(0), "overall": float(reached[:, 7].mean()),
                      "avg": float(reached.mean()), "mean_steps": float(np.mean(steps)), "n": seeds,
-                     "insert_attempts_per_pod": float(np.mean(att)) / 2}
+                     "insert_attempts_per_pod": float(np.mean([a.get("insert_R", 0) + a.get("insert_L", 0)
+                                                               for a in att])) / 2,
+                     "attempts": tries, "hesitations": float(np.mean([a.get("hesitations", 0) for a in att])),
+                     "misaligned": float(np.mean([a.get("misaligned", 0) for a in att]))}
     return out
 
 
@@ -374,11 +464,19 @@ def clearance_sweep(seed: int = 0) -> str:
 
 
 def format_demo_table(tab: dict) -> str:
-    hdr = ["noise"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps", "insert tries/pod"]
+    """Two markdown tables: per-stage success, and the attempts per sub-task (among the episodes that tried)."""
+    hdr = ["demonstrator"] + [n.replace("_", " ") for n in STAGE_NAMES] + ["overall", "avg", "steps"]
     lines = ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
     for name, r in tab.items():
         cells = [f"{name} (n={r['n']})"] + [f"{100 * v:.0f}%" for v in r["per_stage"]]
-        cells += [f"{100 * r['overall']:.0f}%", f"{100 * r['avg']:.1f}%", f"{r['mean_steps']:.0f}",
-                  f"{r['insert_attempts_per_pod']:.2f}"]
+        cells += [f"{100 * r['overall']:.0f}%", f"{100 * r['avg']:.1f}%", f"{r['mean_steps']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    if not all("attempts" in r for r in tab.values()):
+        return "\n".join(lines)
+    hdr = ["demonstrator"] + [f"{label} tries" for label, _ in ATTEMPT_STAGES] + ["hesitations", "misaligned"]
+    lines += ["", "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+    for name, r in tab.items():
+        cells = [name] + [f"{v:.2f}" for v in r["attempts"].values()]
+        cells += [f"{r['hesitations']:.1f}", f"{r['misaligned']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

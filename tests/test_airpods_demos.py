@@ -144,3 +144,55 @@ def test_evaluate_policy_protocol():
     # a policy that does nothing reaches no stage
     r0 = S.evaluate_policy(lambda env, seed: (lambda obs: np.zeros((50, 10))), n_seeds=1, seed0=0)
     assert r0["overall"] == 0.0 and r0["per_stage"].sum() == 0.0 and r0["mean_steps"] == E.MAX_STEPS
+
+
+# ---------------------------------------------------------------- operators of mixed proficiency
+def test_draw_operator_follows_the_mix_and_rejects_a_bad_one():
+    assert {S.draw_operator(s, (0, 0, 1)).name for s in range(20)} == {"worse"}
+    names = [S.draw_operator(s).name for s in range(300)]
+    assert names == [S.draw_operator(s).name for s in range(300)]                  # a function of the seed
+    assert all(abs(names.count(n) / 300 - 1 / 3) < 0.1 for n in S.OPERATORS)
+    for bad in ((1, 1), (1, -1, 1), (0, 0, 0)):
+        with pytest.raises(ValueError, match="operator mix"):
+            S.draw_operator(0, bad)
+
+
+def test_operators_differ_in_pace_hesitation_and_precision():
+    """On the same seeds the worse operator takes longer, hesitates and misaligns more than the better one;
+    the expert (operator None) is the noise-only demonstrator, action for action."""
+    env = E.AirPodsEnv(task="easy")
+    runs = {n: [S.run_demo(env, 4000 + s, operator=op) for s in range(3)] for n, op in S.OPERATORS.items()}
+    steps = {n: np.mean([r["steps"] for r in rs]) for n, rs in runs.items()}
+    assert steps["better"] < steps["okay"] < steps["worse"], steps
+    hes = {n: sum(r["attempts"].get("hesitations", 0) for r in rs) for n, rs in runs.items()}
+    assert hes["worse"] > hes["better"], hes
+    assert all(r["operator"] == n for n, rs in runs.items() for r in rs)
+    expert = S.run_demo(env, 4000, S.DemoNoise(), operator=None)
+    again = S.run_demo(env, 4000, S.DemoNoise())
+    assert expert["operator"] == "expert" and np.array_equal(expert["actions"], again["actions"])
+    assert "hesitations" not in expert["attempts"] and "misaligned" not in expert["attempts"]
+
+
+def test_misaligned_insertions_are_backed_off_and_retried():
+    """An operator that always misaligns (by more than the clearance) fails its first insertion attempts and
+    retries them: more insertion attempts than successful ones."""
+    env = E.AirPodsEnv(task="easy")
+    op = S.Operator("always", misalign_p=1.0, misalign_m=0.012)
+    r = S.run_demo(env, 4100, operator=op)
+    tries = r["attempts"].get("insert_R", 0)
+    assert r["attempts"]["misaligned"] == tries + r["attempts"].get("insert_L", 0) and tries > 1
+    assert r["attempts"].get("insert_R_ok", 0) == 0 and not r["success"]
+
+
+def test_mixed_dataset_names_its_operators_and_is_checked_on_load(tmp_path):
+    import data
+    eps = data.airpods_demo_episodes(3, 0, str(tmp_path), "easy", demonstrators="mixed", mix=(1, 0, 1))
+    path = tmp_path / "airpods_demos_easy_n3_mixed_1-0-1.npz"
+    meta = D.load_dataset(str(path))["meta"]
+    assert meta["demonstrators"] == "mixed" and meta["operator_mix"] == [1, 0, 1]
+    assert [e["operator"] for e in eps] == meta["episode_operators"] == [S.draw_operator(s, (1, 0, 1)).name
+                                                                         for s in range(3)]
+    assert set(meta["episode_operators"]) <= {"better", "worse"}
+    os.rename(path, tmp_path / "airpods_demos_easy_n3.npz")                        # a file under the wrong name
+    with pytest.raises(ValueError, match="other demonstrators"):
+        data.airpods_demo_episodes(3, 0, str(tmp_path), "easy")
