@@ -17,7 +17,7 @@ import torch
 
 import baselines
 from baselines import BaselineConfig
-from data import ENVS
+from data import ENVS, operator_mix
 from flowdpg import FlowDPGConfig
 from iql import IQLConfig
 from sarm import RewardConfig, SARMConfig
@@ -57,6 +57,10 @@ class Config:
     demo_noise: float = setting(1.0, "AirPods: the scripted demonstrator's noise stds times this", "> 0")
     demo_disturbed: int = setting(0, "AirPods: this many more demonstrations, each under one disturbance, recovered",
                                   ">= 0")
+    demonstrators: str = setting("expert", "AirPods: expert (one proficient demonstrator) or mixed (operators "
+                                 "better, okay, worse: airpods_scripted.OPERATORS)", choices=("expert", "mixed"))
+    operator_mix: str = setting("1,1,1", "AirPods, --demonstrators mixed: the weights of the better, okay and worse "
+                                "operators, comma-separated")
     max_steps: int = setting(0, "AirPods: time limit of evaluation and online episodes (0: the env's 600 steps)",
                              ">= 0")
     n_demos: int = setting(200, "demonstrations in D_off", ">= 1")
@@ -64,6 +68,9 @@ class Config:
     ode_steps: int = setting(12, "T, Euler steps of the ODE solve", ">= 1")
     execute: int = setting(0, "actions of each chunk executed before re-planning (0: all H)", ">= 0")
     x0_zero: bool = setting(False, "deployment starts the ODE solve at x0 = 0 (the mode of N(0, I)), not a draw")
+    online_execute: int = setting(-1, "actions of each chunk executed in online data collection (-1: --execute's; "
+                                  "0: the whole chunk, and D_on keeps only the executed chunks, one flow sample each, "
+                                  "as Q-chunking does)", ">= -1")
     explore_x0: bool = setting(True, "online data collection draws x0 ~ N(0, I); off: the deployment's own rule")
     dit_dim: int = setting(1024, "DiT width", ">= 1")
     dit_depth: int = setting(14, "DiT blocks", ">= 1")
@@ -93,6 +100,8 @@ class Config:
                                       "(not in the paper)")
     critic_dropout: float = setting(IQLConfig.dropout, "Dropout in the critics' hidden layers, in their own losses "
                                     "only (not in the paper)", "[0, 1)")
+    critic_action_noise: float = setting(IQLConfig.action_noise, "std of the noise added to the chunk at which Eq. "
+                                         "(qloss) regresses Q (normalised units; not in the paper)", ">= 0")
     beta_stage: float = setting(RewardConfig.beta_stage, "beta_stage, the stage term's weight in Eq. (chunkreward)",
                                 ">= 0", section="reward (sarm.py)")
     r_success: float = setting(RewardConfig.r_success, "r_term on success, Eq. (chunkreward)")
@@ -148,6 +157,10 @@ class Config:
             raise ValueError(f"--device {self.device} requested but CUDA is not available here")
         if self.dit_dim % self.dit_heads:
             raise ValueError(f"--dit-dim {self.dit_dim} must be divisible by --dit-heads {self.dit_heads}")
+        operator_mix(self)
+        if self.online_execute > self.horizon:
+            raise ValueError(f"--online-execute {self.online_execute} is longer than the chunk (horizon "
+                             f"{self.horizon})")
         if self.execute > self.horizon:
             raise ValueError(f"--execute {self.execute} is longer than the chunk (horizon {self.horizon})")
         if self.env == "airpods":
@@ -157,7 +170,8 @@ class Config:
             return self
         for flag, value, default in (("--task", self.task, "standard"), ("--obs", self.obs, "state"),
                                      ("--max-steps", self.max_steps, 0), ("--demo-noise", self.demo_noise, 1.0),
-                                     ("--demo-disturbed", self.demo_disturbed, 0)):
+                                     ("--demo-disturbed", self.demo_disturbed, 0),
+                                     ("--demonstrators", self.demonstrators, "expert")):
             if value != default:
                 raise ValueError(f"{flag} is for --env airpods (the toy has one difficulty, one observation, a "
                                  f"time limit that its observation holds, one demonstrator and no disturbances)")

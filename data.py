@@ -7,6 +7,7 @@ a (N, H, A), normalised action chunks in [-1, 1]; r (N,), Eq. (chunkreward); don
 """
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass
 
@@ -37,7 +38,8 @@ def stage_time_progress(stage, n_stages):
     return np.clip(np.where(stage >= n_stages, 1.0, phi), 0.0, 1.0)
 
 
-def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, obs="state", disturbed=0):
+def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, obs="state", disturbed=0,
+                          demonstrators="expert", mix=(1.0, 1.0, 1.0)):
     """AirPods demonstrations: the dataset file of n episodes (seeds 0 .. n-1, the same for every training
     seed) of the given task difficulty, by the scripted demonstrator with its noise stds times `noise`
     (airpods_scripted.DemoNoise.scaled), generated first if absent.  The file stores the observation before
@@ -45,19 +47,25 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     final stage).  obs "relative" appends airpods_env.relative_features to every stored state, as the env's
     obs_mode "relative" does (the file itself always holds the 48-D states).  disturbed > 0 (`--demo-disturbed`):
     that many more episodes (seeds n ..), each under one disturbance family in turn, which the demonstrator
-    recovers from (airpods_demos.generate_dataset), so that D_off shows recoveries."""
+    recovers from (airpods_demos.generate_dataset), so that D_off shows recoveries.  demonstrators "mixed"
+    (`--demonstrators`): operators of three proficiencies, drawn per episode with weights `mix`
+    (airpods_scripted.OPERATORS); each episode then names its "operator"."""
     # MuJoCo is imported by the AirPods task alone; airpods_demos imports airpods_env first, which sets
     # MUJOCO_GL=egl for offscreen rendering
     import airpods_demos
     import airpods_env
     name = "airpods_demos" + ("" if task == "standard" else f"_{task}") + ("" if n == 100 else f"_n{n}") + \
-        ("" if noise == 1.0 else f"_noise{noise:g}") + (f"_dist{disturbed}" if disturbed else "")
+        ("" if noise == 1.0 else f"_noise{noise:g}") + (f"_dist{disturbed}" if disturbed else "") + \
+        ("" if demonstrators == "expert" else "_mixed" + ("" if tuple(mix) == (1, 1, 1) else "_" + "-".join(
+            f"{w:g}" for w in mix)))
     path = os.path.join(data_dir, name + ".npz")
     want = airpods_demos.DemoNoise.scaled(noise)
     if not os.path.exists(path):
         print(f"[data] {path} not found: generating {n} scripted demonstrations ({task} task, noise x{noise:g}"
-              + (f", and {disturbed} more under a disturbance each)" if disturbed else ")"))
-        airpods_demos.generate_dataset(path, episodes=n, seed0=0, noise=want, task=task, disturbed=disturbed)
+              + (f", and {disturbed} more under a disturbance each" if disturbed else "")
+              + (f", operators {dict(zip(airpods_demos.OPERATORS, mix))})" if demonstrators == "mixed" else ")"))
+        airpods_demos.generate_dataset(path, episodes=n, seed0=0, noise=want, task=task, disturbed=disturbed,
+                                       demonstrators=demonstrators, mix=tuple(mix))
     d = airpods_demos.load_dataset(path)
     if d["meta"].get("n_disturbed", 0) != disturbed or len(d["episode_lengths"]) != n + disturbed:
         raise ValueError(f"{path} holds {len(d['episode_lengths'])} episodes, {d['meta'].get('n_disturbed', 0)} of "
@@ -70,6 +78,13 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     if d["meta"].get("noise", want_json) != want_json:
         raise ValueError(f"{path} was generated with another demonstrator noise ({d['meta']['noise']}); delete it "
                          f"or pass another --data-dir")
+    want_ops = {k: json.loads(json.dumps(dataclasses.asdict(o))) for k, o in airpods_demos.OPERATORS.items()}
+    made_by = (d["meta"].get("demonstrators", "expert"), d["meta"].get("operator_mix", []),
+               d["meta"].get("operators", {}))
+    if made_by != ((demonstrators, list(mix), want_ops) if demonstrators == "mixed" else ("expert", [], {})):
+        raise ValueError(f"{path} was made by other demonstrators ({made_by[0]}, mix {made_by[1]}, operators of "
+                         f"another version); delete it or pass another --data-dir")
+    ops = d["meta"].get("episode_operators") or ["expert"] * len(d["episode_lengths"])
     episodes = []
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
@@ -79,7 +94,7 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
             o = np.concatenate([o, airpods_env.relative_features(o)], 1)
         episodes.append({"obs": o, "actions": d["actions"][idx],
                          "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
-                         "success": bool(d["episode_success"][e])})
+                         "success": bool(d["episode_success"][e]), "operator": ops[e]})
     return episodes
 
 
@@ -90,8 +105,8 @@ def airpods_spec(task, obs="state", max_steps=0):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
     limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)
     return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task, max_steps=limit),
-                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: airpods_demo_episodes(n, seed, data_dir, task,
-                                                                                             noise, obs, disturbed),
+                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0, demonstrators="expert", mix=(1, 1, 1):
+                airpods_demo_episodes(n, seed, data_dir, task, noise, obs, disturbed, demonstrators, mix),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
                 make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task, max_steps=limit),
@@ -106,18 +121,41 @@ def toy_spec(task, obs="state", max_steps=0):
     if obs != "state":
         raise ValueError(f"the toy has one observation; --obs {obs} is for --env airpods")
     return dict(make=toy_env.ToyEnv,
-                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0: toy_demos(n, seed, noise, disturbed),
+                demos=lambda n, seed, data_dir, noise=1.0, disturbed=0, demonstrators="expert", mix=(1, 1, 1):
+                toy_demos(n, seed, noise, disturbed, demonstrators),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)
 
 
-def toy_demos(n, seed, noise=1.0, disturbed=0):
-    if noise != 1.0 or disturbed:
-        raise ValueError("--demo-noise and --demo-disturbed are for --env airpods (the toy's demonstrator has one "
-                         "noise level and no disturbances)")
+def toy_demos(n, seed, noise=1.0, disturbed=0, demonstrators="expert"):
+    if noise != 1.0 or disturbed or demonstrators != "expert":
+        raise ValueError("--demo-noise, --demo-disturbed and --demonstrators are for --env airpods (the toy's "
+                         "demonstrator has one noise level, one random speed per episode and no disturbances)")
     return toy_env.generate_demos(n, seed)
 
 
 ENVS = {"toy": toy_spec, "airpods": airpods_spec}    # env name -> spec(task, obs, max_steps)
+
+
+def operator_mix(cfg):
+    """--operator-mix of a run's config (or of an older run's saved namespace: 1,1,1) as three weights (better,
+    okay, worse); a one-line ValueError unless they are three finite weights >= 0, not all 0."""
+    text = str(getattr(cfg, "operator_mix", "1,1,1"))
+    try:
+        mix = tuple(float(w) for w in text.split(","))
+    except ValueError:
+        mix = ()
+    if len(mix) != 3 or not all(math.isfinite(w) and w >= 0 for w in mix) or sum(mix) <= 0:
+        raise ValueError(f"--operator-mix must be three weights >= 0, not all 0, such as 2,1,1; got {text!r}")
+    return mix
+
+
+def offline_demos(cfg):
+    """D_off's episodes for a run's config (a Config or the saved namespace of an older run, whose missing
+    fields take their defaults)."""
+    g = lambda name, default: getattr(cfg, name, default)
+    return env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, g("demo_disturbed", 0),
+                                  g("demonstrators", "expert"),
+                                  operator_mix(cfg))
 
 
 def env_spec(cfg):
@@ -163,18 +201,19 @@ class Normalizer:
         return (a + 1) / 2 * np.maximum(self.act_high - self.act_low, 1e-6) + self.act_low
 
 
-def chunk_episodes(episodes, H, time_in_obs=True):
+def chunk_episodes(episodes, H, time_in_obs=True, plans_only=False):
     """Every step t of every episode -> one chunk transition (o_t, a_{t:t+H}, o_{t+H}).  Actions past the
     episode end repeat its last action; o_{t+H} is clipped to the last observation.  success / failed mark the
     chunk in which the episode ended (for the terminal term of Eq. chunkreward).  done (no bootstrap in Eq.
     qloss) marks success, and the time limit only where time is part of the observation (the toy); where it
     is not (AirPods), a time-limit truncation is not a state of the MDP, so its chunk bootstraps through
-    V(o_{t+H}) and only the failure reward r_fail marks it."""
+    V(o_{t+H}) and only the failure reward r_fail marks it.  plans_only: only the steps at which a rollout
+    sampled a chunk (its "plan_starts"), so that each stored chunk is one executed flow sample."""
     out = {k: [] for k in ("obs", "actions", "next_obs", "done", "success", "failed", "z", "z_next", "phi",
                            "phi_next")}
     for e in episodes:
         L = len(e["actions"])
-        for t in range(L):
+        for t in (e["plan_starts"] if plans_only else range(L)):
             idx = np.minimum(np.arange(t, t + H), L - 1)
             tn, done = min(t + H, L), t + H >= L
             out["obs"].append(e["obs"][t])
@@ -220,10 +259,11 @@ def sample(buf, n, gen):
     return {k: v[idx] for k, v in buf.items()}
 
 
-def add_episodes(on_buf, episodes, H, spec, sarm, rcfg, norm, oracle, device, phase):
+def add_episodes(on_buf, episodes, H, spec, sarm, rcfg, norm, oracle, device, phase, plans_only=False):
     """D_on <- D_on + the chunks of new rollouts, rewards labelled by SARM (Algorithm alg:main, online phase).
-    Unstable simulations are reported and discarded.  Returns the buffer and SARM's stage accuracy on these
-    episodes against the env's privileged stage ({"sarm/don_stage_acc": ...}; {} if none was kept)."""
+    plans_only: each executed chunk once (chunk_episodes).  Unstable simulations are reported and discarded.
+    Returns the buffer and SARM's stage accuracy on these episodes against the env's privileged stage
+    ({"sarm/don_stage_acc": ...}; {} if none was kept)."""
     bad = [i for i, e in enumerate(episodes) if e["unstable"]]
     if bad:
         print(f"\n[{phase}] discarding {len(bad)} unstable rollout(s) of {len(episodes)}")
@@ -232,6 +272,6 @@ def add_episodes(on_buf, episodes, H, spec, sarm, rcfg, norm, oracle, device, ph
         return on_buf, {}
     z_hat, _ = sarm.predict(torch.as_tensor(np.concatenate([e["obs"] for e in episodes]), dtype=torch.float32))
     acc = float((z_hat.numpy() == np.concatenate([e["stage"] for e in episodes])).mean())
-    ch = chunk_episodes(episodes, H, spec["time_in_obs"])
+    ch = chunk_episodes(episodes, H, spec["time_in_obs"], plans_only)
     return cat_buffers(on_buf, to_tensors(ch, label_rewards(ch, sarm, rcfg, oracle), norm, device)), \
         {"sarm/don_stage_acc": acc}

@@ -14,6 +14,9 @@ dropout (0 by default, not in the paper; with layer_norm it is DroQ's critic, Hi
 after each hidden Linear of both critics and their targets.  It acts only while the head is in train mode, which
 train.update sets for the critic's own losses (Eqs. vloss, qloss) alone: the actor's gradient, the baselines'
 weights, the plots and the checks read the head in eval mode, the deterministic critic.
+action_noise (0 by default, not in the paper) adds N(0, action_noise^2) to the chunk that Eq. (qloss) regresses
+Q_phi_i(s, a) at (normalised action units; V's chunk in Eq. vloss stays clean): a smoothing of Q over actions, so
+that grad_a Q follows how the return changes between nearby chunks rather than the fit at each data point.
 """
 import copy
 from dataclasses import dataclass
@@ -31,6 +34,7 @@ class IQLConfig:
     layers: int = 3         # MLP hidden layers
     layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm)
     dropout: float = 0.0      # Dropout after each hidden Linear of the critics (not in the paper; --critic-dropout)
+    action_noise: float = 0.0  # std of the noise on Eq. (qloss)'s chunk (not in the paper; --critic-action-noise)
 
 
 def mlp(inp, hidden, layers, out=1, layer_norm=False, dropout=0.0):
@@ -96,12 +100,14 @@ def bootstrap_target(head: ValueHead, r, s_next, done, gamma, horizon):
         return r + (gamma ** horizon) * (1.0 - done) * head.value(s_next)
 
 
-def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon):
-    """Eq. (qloss) summed over both critics."""
+def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon, action_noise=0.0):
+    """Eq. (qloss) summed over both critics; action_noise > 0 regresses Q at a + N(0, action_noise^2)."""
     if r.shape != (s.shape[0],) or done.shape != r.shape or s_next.shape != s.shape:
         raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; got r "
                          f"{tuple(r.shape)}, done {tuple(done.shape)}, s_next {tuple(s_next.shape)}")
     y = bootstrap_target(head, r, s_next, done, gamma, horizon)
+    if action_noise > 0:
+        a = a + action_noise * torch.randn_like(a)
     q1, q2 = head.q_both(s, a)
     return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
 
@@ -111,13 +117,13 @@ class CriticObjective(nn.Module):
     is reached through methods (q_both, value), not forward, so this is what DistributedDataParallel wraps
     under torchrun (distributed.py); in one process it is the same two function calls."""
 
-    def __init__(self, head: ValueHead, tau, gamma, horizon):
+    def __init__(self, head: ValueHead, tau, gamma, horizon, action_noise=0.0):
         super().__init__()
-        self.head, self.tau, self.gamma, self.horizon = head, tau, gamma, horizon
+        self.head, self.tau, self.gamma, self.horizon, self.action_noise = head, tau, gamma, horizon, action_noise
 
     def forward(self, s, a, r, s_next, done):
         return (value_loss(self.head, s, a, self.tau),
-                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon))
+                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon, self.action_noise))
 
 
 @torch.no_grad()

@@ -27,7 +27,11 @@ def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
     or by sampler(s, x0) where given (a baseline's policy, train.chunk_sampler); only the chunk's first
     cfg.execute actions are returned (receding horizon; 0 = the whole chunk).  cfg.x0_zero starts every solve
     at x0 = 0 at deployment; explore=True (the online phase's data collection) draws x0 ~ N(0, I) unless
-    cfg.explore_x0 is False, which keeps the deployment's rule."""
+    cfg.explore_x0 is False, which keeps the deployment's rule, and executes cfg.online_execute actions where
+    it is not -1."""
+    n_exec = cfg.execute
+    if explore and getattr(cfg, "online_execute", -1) >= 0:        # a saved run older than the option: -1
+        n_exec = cfg.online_execute
     sampler = sampler or (lambda s, x0: sample_actions(actor, s, cfg.ode_steps, x0=x0))
 
     def act(obs):
@@ -35,7 +39,7 @@ def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
         if cfg.x0_zero and not (explore and cfg.explore_x0):   # still a pure ODE solve, from the noise's mean
             x0 = torch.zeros_like(x0)
-        return norm.unact(sampler(s, x0).cpu().numpy())[:, :cfg.execute or cfg.horizon]
+        return norm.unact(sampler(s, x0).cpu().numpy())[:, :n_exec or cfg.horizon]
     return act
 
 
@@ -50,20 +54,22 @@ def reached_of(info):
 
 def rollout(spec, policy, seeds):
     """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop); the
-    stored actions are the executed ones, clipped to the env's action box."""
+    stored actions are the executed ones, clipped to the env's action box, and "plan_starts" the steps at which
+    a chunk was sampled."""
     envs = [spec["make"]() for _ in seeds]
     episodes = []
     for env, sd in zip(envs, seeds):
         o, info = env.reset(seed=int(sd))
         episodes.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
                          "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False,
-                         "seed": int(sd)})
+                         "seed": int(sd), "plan_starts": []})
     active = list(range(len(envs)))
     while active:
         chunks = policy(np.stack([episodes[i]["obs"][-1] for i in active]))
         still = []
         for j, i in enumerate(active):
             space = getattr(envs[i], "action_space", None)
+            episodes[i]["plan_starts"].append(len(episodes[i]["actions"]))
             for a in chunks[j]:
                 if space is not None:               # store what is executed: both envs clip to their box
                     a = np.clip(a, space.low, space.high)
@@ -141,15 +147,16 @@ def eval_only(path, n_episodes, seed, disturbance=None, x0_zero=None):
     return {name: res}
 
 
-def run_setting(path, n, seed, T, ex, sigma, corners=False):
-    """The saved policy evaluated from x0 = sigma z (corners: sigma sign(z)), z ~ N(0, I) -> evaluate's results."""
+def run_setting(path, n, seed, T, ex, sigma, corners=False, with_episodes=False):
+    """The saved policy evaluated from x0 = sigma z (corners: sigma sign(z)), z ~ N(0, I) -> evaluate's results
+    (with_episodes: and its episodes)."""
     cfg, norm, actor = load_policy(path)                # a fresh copy per setting: nothing carries over
     cfg.ode_steps, cfg.execute, cfg.x0_zero = T, ex, False     # x0 is drawn below and scaled by sigma
     sampler = lambda s, z: sample_actions(actor, s, T, x0=sigma * (torch.sign(z) if corners else z))
     seed = cfg.seed if seed is None else seed
-    res, _ = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed), sampler),
-                      n, seed)
-    return res
+    res, episodes = evaluate(env_spec(cfg), make_policy(actor, norm, cfg, torch.Generator().manual_seed(seed),
+                                                        sampler), n, seed)
+    return (res, episodes) if with_episodes else res
 
 
 def disturbance_table(spec, actors, norm, cfg, n, run):

@@ -63,10 +63,29 @@ from checkpoints import (
     set_rng_state,
 )
 from config import NAMES, Config, baseline_cfg, flowdpg_cfg, iql_cfg, method_list, parse_args, sarm_rcfg, sub_config
-from data import Normalizer, add_episodes, cat_buffers, chunk_episodes, env_spec, label_rewards, sample, to_tensors
+from data import (
+    Normalizer,
+    add_episodes,
+    cat_buffers,
+    chunk_episodes,
+    env_spec,
+    label_rewards,
+    offline_demos,
+    sample,
+    to_tensors,
+)
 from distributed import WORLD
 from dit import DiTConfig, VelocityField
-from flowdpg import add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss, lambda_schedule, update_direction_cosine
+from flowdpg import (
+    add_grads,
+    dpg_adjoint_grad,
+    dpg_bptt_loss,
+    flow_terms,
+    flowdpg_loss,
+    lambda_schedule,
+    sq_norm,
+    update_direction_cosine,
+)
 from iql import CriticObjective, ValueHead, update_targets
 from reports import summarize_seeds, write_run_plots, write_table
 from rollouts import RolloutWorker, disturbance_table, evaluate, make_policy, rollout
@@ -80,7 +99,7 @@ SEED_STREAMS = {
     "batches_online": (7919, 9),         # the online phase's mini-batches (+ 1,000,003 per torchrun rank)
     "rollout_x0": (31, 1),               # x0 of the online phase's in-process rollouts
     "online_episodes": (10_000, 5_000_000),  # env seeds of the online episodes (+ 50,000,000 per rollout worker)
-    "diagnostic": (131, 0),              # the toy's cosine check (+ the step): its own x0, t
+    "diagnostic": (131, 0),              # the toy's cosine check, online L_BC on D_on (+ the step): own x0, t
 }
 
 
@@ -128,7 +147,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
         if method in baselines.METHODS else {}
     return Agent(actor, head, opt_actor, opt_critic, method, ema, extra, bcfg,
-                 CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon))
+                 CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon, cfg.critic_action_noise))
 
 
 def chunk_sampler(agent, pol, extra, cfg):
@@ -307,7 +326,7 @@ def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm):
     if episodes:
         ph.n_episodes += len(episodes)
         ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
-                                                  cfg.oracle_reward, cfg.device, ph.name)
+                                                  cfg.oracle_reward, cfg.device, ph.name, cfg.online_execute == 0)
 
 
 def sync_deployed(ph, agent):
@@ -328,6 +347,18 @@ def toy_diagnostic(ph, agent, batch, cfg, k):
                                 cfg.ode_steps, flowdpg_cfg(cfg), x0, t)
     ph.cos_history.append(c)
     return c
+
+
+def d_on_bc(ph, agent, cfg, k, n):
+    """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it collects?), with its
+    own draws (the "diagnostic" stream), so that the training's batches and noise are untouched."""
+    g = torch.Generator().manual_seed(seed_stream(cfg.seed, "diagnostic", k))
+    b = sample(ph.on_buf, n, g)
+    x0 = torch.randn(b["a"].shape, generator=g).to(b["a"].device)
+    t = torch.rand(len(x0), generator=g).to(b["a"].device)
+    with torch.no_grad():
+        f = flow_terms(agent.actor, b["s"], b["a"], x0, t)
+    return sq_norm(f["v_t"] - f["u_t"]).mean().item()
 
 
 def print_progress(ph, k, metrics):
@@ -393,6 +424,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             if diagnose and k % cfg.diag_every == 0:
                 metrics["diag/cos_flowdpg_bptt"] = toy_diagnostic(ph, agent, batch, cfg, k)
             if log_step:
+                if online and ph.on_buf is not None and agent.method in ("bc", "flowdpg"):
+                    metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0, **ph.d_on_metrics})
                 print_progress(ph, k, metrics)
             if k % cfg.ckpt_every == 0 or k == n_steps:
@@ -435,7 +468,7 @@ def run_one(cfg):
     # 1. demonstrations D_off (rank 0 first: it generates the dataset file that the other ranks then read)
     if WORLD.rank:
         distributed.barrier()
-    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, cfg.demo_disturbed)
+    demos = offline_demos(cfg)
     if WORLD.rank == 0:
         distributed.barrier()
     print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "

@@ -236,3 +236,58 @@ def test_online_batch_ratio(ratio, n_on):
         expected = torch.cat([off2["s"][torch.randint(50, (4,), generator=g2)],
                               on2["s"][torch.randint(30, (4,), generator=g2)]])
         assert torch.equal(train.mixed_batch(off2, on2, 8, 0.5, g)["s"], expected)
+
+
+@pytest.mark.parametrize("online_execute", [-1, 0, 2])
+def test_online_execute_sets_the_collected_chunk_length(online_execute):
+    """--online-execute: the online collection runs that many actions of each chunk (0: all H; -1: --execute's),
+    the deployment keeps --execute."""
+    cfg, ag, _ = _toy_agent(["--execute", "3", "--online-execute", str(online_execute)])
+    norm = Normalizer(np.zeros(5, np.float32), np.ones(5, np.float32), -np.ones(2, np.float32), np.ones(2, np.float32))
+    obs = np.zeros((2, 5), np.float32)
+    explore = make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(1), explore=True)(obs)
+    deployed = make_policy(ag.actor, norm, cfg, torch.Generator().manual_seed(1))(obs)
+    assert explore.shape[1] == {-1: 3, 0: cfg.horizon, 2: 2}[online_execute] and deployed.shape[1] == 3
+
+
+def test_plans_only_keeps_one_chunk_per_executed_flow_sample():
+    """chunk_episodes(plans_only=True): only the steps at which a chunk was sampled (rollout's plan_starts), each
+    chunk its own executed actions; the default keeps every step."""
+    L, H = 10, 4
+    e = _episode(L, success=False)
+    e["actions"] = np.arange(2 * L, dtype=np.float32).reshape(L, 2)
+    e["plan_starts"] = [0, 4, 8]
+    ch = chunk_episodes([e], H, time_in_obs=False, plans_only=True)
+    np.testing.assert_array_equal(ch["obs"][:, 0], [0, 4, 8])
+    np.testing.assert_array_equal(ch["actions"][1], e["actions"][4:8])
+    np.testing.assert_array_equal(ch["next_obs"][:, 0], [4, 8, 10])
+    assert len(chunk_episodes([e], H, time_in_obs=False)["obs"]) == L
+
+
+def test_rollout_records_its_plan_starts():
+    """rollout's plan_starts are the steps at which the policy was called: every `execute` steps."""
+    from data import env_spec
+    from rollouts import rollout
+    cfg, _, _ = _toy_agent([])
+    calls = []
+
+    def policy(obs):
+        calls.append(len(obs))
+        return np.zeros((len(obs), 3, 2), np.float32)
+
+    ep = rollout(env_spec(cfg), policy, [0])[0]
+    assert ep["plan_starts"] == list(range(0, len(ep["actions"]), 3)) and len(calls) == len(ep["plan_starts"])
+
+
+def test_deploy_check_stalls_counts_still_steps_in_the_stage_a_failed_episode_ends_in():
+    from tools.deploy_check import STILL, stalls
+    moving, still = np.full(10, 0.5, np.float32), np.zeros(10, np.float32)
+    a = np.stack([moving] * 4 + [still] * 3 + [moving] + [still] * 2)           # 10 steps of 10 action entries
+    e = {"success": False, "stage": np.array([0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1]), "actions": a}
+    ok = dict(e, success=True)
+    names = ["first", "second"]
+    assert stalls([e, ok], "airpods", names) == {"second": (1, 5 / 7)}        # stage 1: 7 steps, 5 still
+    a2 = a.copy()
+    a2[:, [3, 4, 8, 9]] = 1.0                                                   # yaw and grippers do not count
+    assert stalls([dict(e, actions=a2)], "airpods", names) == {"second": (1, 5 / 7)}
+    assert STILL > 0

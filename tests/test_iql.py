@@ -225,3 +225,18 @@ def test_actor_step_uses_the_twin_minimum():
     torch.testing.assert_close(twins, step(m, m))
     assert not torch.allclose(twins, step(head.q1, head.q1))
     assert not torch.allclose(twins, step(head.q2, head.q2))
+
+
+def test_critic_action_noise_regresses_q_at_the_noisy_chunk():
+    """--critic-action-noise: Eq. (qloss) at a + sigma z, z ~ N(0, I) drawn from torch's generator; 0 is the clean
+    loss, and the noisy loss equals the clean loss at the same perturbed chunk."""
+    torch.manual_seed(0)
+    head = ValueHead(3, 8, IQLConfig(hidden=16, layers=2))
+    s, a, r, s2, d = torch.randn(5, 3), torch.randn(5, 4, 2), torch.randn(5), torch.randn(5, 3), torch.zeros(5)
+    clean = critic_loss(head, s, a, r, s2, d, 0.99, 4)
+    assert critic_loss(head, s, a, r, s2, d, 0.99, 4, action_noise=0.0) == clean
+    torch.manual_seed(1)
+    noisy = critic_loss(head, s, a, r, s2, d, 0.99, 4, action_noise=0.3)
+    torch.manual_seed(1)
+    z = torch.randn_like(a)
+    assert noisy == critic_loss(head, s, a + 0.3 * z, r, s2, d, 0.99, 4) and noisy != clean

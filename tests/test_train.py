@@ -58,6 +58,9 @@ def test_smoke_run_writes_the_run_folder(tmp_path, capsys):
     assert all("critic/q_loss" not in r for r in rows if r["phase"] == "bc_offline")        # BC: no critic
     acc = [r["sarm/don_stage_acc"] for r in rows if r["phase"] == "flowdpg_online" and "sarm/don_stage_acc" in r]
     assert acc and all(0.0 <= x <= 1.0 for x in acc)                       # SARM checked on D_on
+    bc_on = [r["actor/bc_d_on"] for r in rows if r["phase"] == "flowdpg_online" and "actor/bc_d_on" in r]
+    assert bc_on and all(np.isfinite(x) and x > 0 for x in bc_on)          # L_BC on D_on's chunks, online only
+    assert all("actor/bc_d_on" not in r for r in rows if r["phase"].endswith("offline"))
     assert "FlowDPG (+online)" in open(os.path.join(run, "results.md")).read()
     assert len({r["phase"] for r in rows}) == 4                                              # sarm + 3 phases
     with pytest.raises(ValueError, match="already holds a run"):
@@ -777,3 +780,25 @@ def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
     checkpoints.load_ckpt(str(tmp_path / "ck.pt"), fresh)
     for p, q in zip(ag.extra["noise_actor"].parameters(), fresh.extra["noise_actor"].parameters()):
         assert torch.equal(p, q)
+
+
+@pytest.mark.slow
+def test_branch_online_reruns_the_online_phase_alone_from_the_offline_checkpoint(tmp_path):
+    """tools.branch_online: with no setting changed, the branch's online phase is the source run's, number for
+    number; with --online-execute 0 it trains again from the same offline policy, and offline settings are
+    refused before anything is written."""
+    from tools import branch_online
+    src, same, whole = (str(tmp_path / n) for n in ("src", "same", "whole"))
+    results = train.main(TINY + ["--run-dir", src, "--execute", "4"])
+    again = branch_online.main([src, same])
+    assert list(again) == list(results)
+    for row in results:
+        assert again[row] == pytest.approx(results[row]), row
+    phases = [r["phase"] for r in read_metrics(same)]
+    assert phases.count("flowdpg_online") == len([r for r in read_metrics(src) if r["phase"] == "flowdpg_online"])
+    other = branch_online.main([src, whole, "--set", "online_execute=0"])
+    assert other["FlowDPG (offline)"] == results["FlowDPG (offline)"] and other["BC"] == results["BC"]
+    assert json.load(open(os.path.join(whole, "config.json")))["online_execute"] == 0
+    with pytest.raises(ValueError, match="only the online phase's settings"):
+        branch_online.main([src, str(tmp_path / "bad"), "--set", "alpha=0"])
+    assert not os.path.exists(tmp_path / "bad")
