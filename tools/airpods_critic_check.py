@@ -1,15 +1,19 @@
 """Critic diagnostics of a finished AirPods run: does the learned critic carry what FlowDPG's shift needs?
 
-    python -m tools.airpods_critic_check runs/RUN [--phase flowdpg_offline] [--n 2048] [--seed 0] [--rollouts 16]
-    python -m tools.airpods_critic_check runs/RUN --steer 0 0.01 0.03 [--steer-dims right-xyz]    # (e) alone
+    python -m tools.airpods_critic_check runs/RUN [--phase flowdpg_offline] [--held-out 60] [--n 2048] [--rollouts 16]
+    python -m tools.airpods_critic_check runs/RUN --steer 0 0.01 [--steer-dims right-xyz] [--steer-actor bc_offline]
 
-On the run's own offline chunks (o_t, x1 = a_{t:t+H}), all of them for (a), a fixed random subset of --n for
-(b)-(d), with the run's saved twin critics Q_phi1, Q_phi2 (iql.py), the deployed (EMA) actor, the trained
-actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
-  (a) Q = min_i Q_phi_i(s, x1) on the demonstrator's insertion and pod-grasp attempts, good vs failed, and the
-      ranking AUC P(Q_good > Q_failed) within each stage.  Attempts are labelled by replaying the scripted
-      demonstrator (airpods_scripted.demo_script, same seeds and noise as the dataset, checked action for
-      action) with its attempt counters: an attempt is failed if the demonstrator backed off and retried.
+On held-out demonstrations (--held-out N episodes of the run's demonstrator on seeds the critic was not trained
+on; --held-out 0: the run's own D_off, replayed and checked action for action), their chunks
+(o_t, x1 = a_{t:t+H}), all of them for (a), a fixed random subset of --n for (b)-(d), with the run's saved twin
+critics Q_phi1, Q_phi2 (iql.py), V_psi, the deployed (EMA) actor, the trained actor of ckpt_<phase>.pt where it
+is kept, and the normaliser, it prints:
+  (a) the advantage A = min_i Q_phi_i(s, x1) - V_psi(s), which ranks chunks at a state (Q alone also ranks
+      the states they start from), and Q for comparison:
+      - within each stage, the AUC P(A_better > A_worse) of the "better" operator's chunks over the "worse"
+        one's (--demonstrators mixed; airpods_scripted.OPERATORS);
+      - per sub-task (pod grasps and insertions), the AUC of the chunks of attempts that succeeded over those
+        of attempts that were backed off and retried, from the demonstrator's attempt counters.
   (a') with --rollouts N: the same question on the run's own policy, N episodes (x0 = 0): its chunks in the
       insertion stages, good if the episode later gets past that stage, failed if it never does.
   (b) Eq. (project) a_hat = x_t + (1 - t) v(x_t, t, s) at random t: |Q(s, a_hat) - Q(s, x1)|, and with
@@ -19,12 +23,16 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
   (c) flowdpg.update_direction_cosine: the cosine between the FlowDPG update (Eq. flowdpg_grad_recap) and the
       BPTT-DPG gradient (Eq. vanilla_dpg, App. A) under q_fn = min of the twin critics, as train.py uses.
   (d) on held-pod states of the insertion stages: the cosine between grad_a Q (summed over the chunk, right
-      arm x, y, z, in metres of commanded motion) and the pod-to-pocket vector (xy and xyz) that the sim knows.
+      arm x, y, z, in metres of commanded motion) and the pod-to-pocket vector (xy and xyz) that the sim knows,
+      the direction of progress; and, in the stages in which the left arm only holds the case (open case to
+      close case), the share of ||grad_a Q||^2 on the left arm's yaw, on which no outcome there depends
+      (1 / 10 of the action entries).
   (e) with --steer C [C ...]: does grad_a Q help at the states the policy visits?  The deployed policy is
       evaluated (--steer-episodes, the run's evaluation seeds) with every sampled chunk a shifted along the
       critic's gradient, a + Delta, Delta = C ||a - x0|| g / (||g|| + eps), g = grad_a min_i Q(s, a): Eq.
       (adaptive)'s shift with u = a - x0, applied at deployment instead of distilled.  C = 0 is the run's own
-      policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries.  This is a
+      policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries; --steer-actor
+      bc_offline steers the run's BC policy with the --phase critic instead.  This is a
       diagnostic of the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
@@ -34,32 +42,39 @@ import numpy as np
 import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
-from airpods_scripted import DemoNoise, demo_script
+from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv, relative_features
+from airpods_scripted import DemoNoise, demo_script, draw_operator
 from checkpoints import load_run
 from config import flowdpg_cfg
-from data import chunk_episodes, env_spec
+from data import chunk_episodes, env_spec, offline_demos, operator_mix, stage_time_progress
 from dit import sample_actions
 from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from rollouts import evaluate, make_policy, rollout
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")      # the attempt counters labelled in (a)
+HELD_OUT_SEED0 = 1_000_000     # env seeds of the held-out demonstrations: D_off uses 0 .. n_demos - 1
 
 
-def replay_attempts(demos, task, noise=1.0):
-    """Replay the demonstrator on each dataset seed (same noise, DemoNoise.scaled(noise), checked action for
-    action).  Per step (N, 3): the attempt running (index into KEYS, -1 for other sub-tasks), whether it was
-    good (insertion: the pod entered, its _ok counter rose during the attempt; pod grasp: the pod is held at the
-    attempt's end) and the attempt's serial number; and (N, 3), while the right arm holds a pod, the
-    pod-to-pocket vector (m, world frame; NaN otherwise)."""
-    env, labels, vecs, serial = AirPodsEnv(task=task), [], [], 0
-    for e, ep in enumerate(demos):
-        env.reset(seed=e)
-        stats, seg, held, ok, vec = {}, [], [], [], []
-        last, prev = None, {}
-        for i, a in enumerate(demo_script(env, DemoNoise.scaled(noise), np.random.default_rng([e, 12345]), stats)):
+def labelled_demos(cfg, seeds, check=None):
+    """The run's demonstrator (airpods_scripted: the expert, or an operator drawn per seed with the run's mix)
+    on the given env seeds, as D_off's episodes are made.  Returns (episodes, labels, vecs): episodes as
+    data.offline_demos gives them (with the run's observation, and "operator"); per step (N, 3): the attempt
+    running (index into KEYS, -1 for other sub-tasks), whether it was good (insertion: the pod entered, its
+    _ok counter rose during the attempt; pod grasp: the pod is held at the attempt's end) and the attempt's
+    serial number; and (N, 3), while the right arm holds a pod, the pod-to-pocket vector (m, world frame; NaN
+    otherwise).  check: D_off's episodes for these seeds, which the actions must reproduce."""
+    env, episodes, labels, vecs, serial = AirPodsEnv(task=cfg.task), [], [], [], 0
+    mixed = getattr(cfg, "demonstrators", "expert") == "mixed"
+    mix = operator_mix(cfg)
+    for e, seed in enumerate(seeds):
+        op = draw_operator(seed, mix) if mixed else None
+        _, info0 = env.reset(seed=int(seed))
+        stats, seg, held, ok, vec, obs, acts, stage = {}, [], [], [], [], [env._state_vector()], [], [info0["stage"]]
+        last, prev, info = None, {}, {"success": False}
+        for i, a in enumerate(demo_script(env, DemoNoise.scaled(cfg.demo_noise),
+                                          np.random.default_rng([int(seed), 12345]), stats, op)):
             a = a.astype(np.float32)
-            if i >= len(ep["actions"]) or not np.array_equal(a, ep["actions"][i]):
+            if check is not None and (i >= len(check[e]["actions"]) or not np.array_equal(a, check[e]["actions"][i])):
                 raise ValueError(f"replay of demonstration {e} departs from the dataset at step {i}: regenerate it")
             for k, c in stats.items():                  # the attempt counter incremented last is the running one
                 if not k.endswith("_ok") and c != prev.get(k, 0):
@@ -71,12 +86,22 @@ def replay_attempts(demos, task, noise=1.0):
             held.append(pod)
             vec.append(env.slot_world(pod[-1])[0] - env.body_pose(pod)[0] if pod in ("pod_R", "pod_L")
                        else np.full(3, np.nan))
-            _, _, term, trunc, _ = env.step(a)
+            _, _, term, trunc, info = env.step(a)
+            acts.append(a)
+            obs.append(env._state_vector())
+            stage.append(info["stage"])
             if term or trunc:
                 break
         n = len(seg)
-        if n != len(ep["actions"]):
-            raise ValueError(f"replay of demonstration {e} has {n} steps, the dataset {len(ep['actions'])}")
+        if check is not None and n != len(check[e]["actions"]):
+            raise ValueError(f"replay of demonstration {e} has {n} steps, the dataset {len(check[e]['actions'])}")
+        o = np.asarray(obs[:-1] + obs[-2:-1], np.float32)   # as the dataset file: the last state stands for the end
+        if cfg.obs == "relative":
+            o = np.concatenate([o, relative_features(o)], 1)
+        stage = np.asarray(stage, np.int64)
+        episodes.append({"obs": o, "actions": np.asarray(acts), "stage": stage,
+                         "progress": stage_time_progress(stage, len(STAGE_NAMES)), "success": bool(info["success"]),
+                         "operator": op.name if op else "expert"})
         lab, start = np.full((n, 3), -1, np.int64), 0
         for i in range(1, n + 1):
             if i == n or seg[i] != seg[start]:
@@ -92,7 +117,7 @@ def replay_attempts(demos, task, noise=1.0):
                 start = i
         labels.append(lab)
         vecs.append(np.asarray(vec))
-    return np.concatenate(labels), np.concatenate(vecs)
+    return episodes, np.concatenate(labels), np.concatenate(vecs)
 
 
 def policy_attempts(cfg, norm, actor, head, n, seed):
@@ -178,13 +203,16 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run")
     p.add_argument("--phase", default="flowdpg_offline")
-    p.add_argument("--n", type=int, default=2048, help="random dataset chunks for (b)-(d)")
+    p.add_argument("--held-out", type=int, default=60, help="held-out demonstrations for (a)-(d) (0: D_off's)")
+    p.add_argument("--n", type=int, default=2048, help="random chunks for (b)-(d)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rollouts", type=int, default=0, help="(a') also roll out the run's policy this many episodes")
     p.add_argument("--steer", type=float, nargs="+", default=None, metavar="C",
                    help="(e) only: evaluate the deployed policy with its chunks shifted by C along grad_a Q (C >= 0)")
     p.add_argument("--steer-episodes", type=int, default=50)
     p.add_argument("--steer-dims", choices=sorted(STEER_DIMS), default="all")
+    p.add_argument("--steer-actor", default=None, metavar="PHASE",
+                   help="(e) steer this phase's deployed actor (e.g. bc_offline) with --phase's critic")
     args = p.parse_args(argv)
     if args.steer is not None and (args.steer_episodes < 1 or not all(np.isfinite(c) and c >= 0 for c in args.steer)):
         raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {args.steer} and "
@@ -194,10 +222,18 @@ def main(argv=None):
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
     if args.steer is not None:                  # (e) alone: it is the slow part (an evaluation per C)
-        steer_table(cfg, norm, ema, head, args.steer, args.steer_episodes, args.steer_dims)
+        actor = load_run(args.run, args.steer_actor)[2] if args.steer_actor else ema
+        print(f"(e) the {args.steer_actor or args.phase} policy, steered by the {args.phase} critic")
+        steer_table(cfg, norm, actor, head, args.steer, args.steer_episodes, args.steer_dims)
         return 0
-    demos = env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise,
-                                   getattr(cfg, "demo_disturbed", 0))
+    if args.held_out:
+        seeds = HELD_OUT_SEED0 + np.arange(args.held_out)
+        demos, lab, vec = labelled_demos(cfg, seeds)
+        where = f"{args.held_out} held-out demonstrations (seeds {seeds[0]}..{seeds[-1]})"
+    else:
+        own = offline_demos(cfg)
+        demos, lab, vec = labelled_demos(cfg, np.arange(len(own)), check=own)
+        where = f"the run's own {len(own)} demonstrations (D_off)"
     ch = chunk_episodes(demos, cfg.horizon, False)
     s_all = torch.as_tensor(norm.obs(ch["obs"]), dtype=torch.float32)
     x_all = torch.as_tensor(norm.act(ch["actions"]), dtype=torch.float32)
@@ -205,20 +241,26 @@ def main(argv=None):
     with torch.no_grad():
         q_all = torch.cat([q_fn(s_all[i:i + 4096], x_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
         adv_all = q_all - torch.cat([head.value(s_all[i:i + 4096]) for i in range(0, len(s_all), 4096)]).numpy()
-    print(f"run {args.run} ({args.phase}): {len(demos)} demos, {len(s_all)} chunks; "
-          f"Q over the data mean {q_all.mean():.3f}, "
-          f"std {q_all.std():.3f}; alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
+    ops = np.concatenate([[e["operator"]] * len(e["actions"]) for e in demos])
+    counts = {o: sum(e["operator"] == o for e in demos) for o in dict.fromkeys(e["operator"] for e in demos)}
+    print(f"run {args.run} ({args.phase}) on {where}: {len(s_all)} chunks, operators {counts}, demo success "
+          f"{np.mean([e['success'] for e in demos]):.0%}; Q over them mean {q_all.mean():.3f}, std {q_all.std():.3f}; "
+          f"alpha {cfg.alpha}, lambda_max {cfg.lambda_max}, tau {cfg.tau}")
 
-    # (a) good vs failed attempts of the demonstrator, Q of the dataset chunk, per attempt kind
-    lab, vec = replay_attempts(demos, cfg.task, cfg.demo_noise)
-    print("(a) demonstrator attempts (chunks starting in the attempt): kind | n good / n failed chunks "
-          "(attempts) | mean Q good / failed | AUC(Q good > Q failed) | AUC of the advantage Q - V")
+    # (a) the advantage ranks chunks: better vs worse operator within each stage; succeeded vs retried attempts
+    print("(a) within each stage, the better operator's chunks over the worse one's: stage | n better / worse | "
+          "AUC by Q - V | AUC by Q")
+    for z, name in enumerate(STAGE_NAMES):
+        mb, mw = (ch["z"] == z) & (ops == "better"), (ch["z"] == z) & (ops == "worse")
+        print(f"    {name:12s} | {mb.sum()} / {mw.sum()} | {auc(adv_all[mb], adv_all[mw]):.3f} | "
+              f"{auc(q_all[mb], q_all[mw]):.3f}")
+    print("    attempts that succeeded over those retried (chunks starting in the attempt): kind | n chunks good / "
+          "retried (attempts) | AUC by Q - V | AUC by Q")
     for j, k in enumerate(KEYS):
         mg, mf = (lab[:, 0] == j) & (lab[:, 1] == 1), (lab[:, 0] == j) & (lab[:, 1] == 0)
-        g, f = q_all[mg], q_all[mf]
         ng_att, nf_att = (len(np.unique(lab[(lab[:, 0] == j) & (lab[:, 1] == gd), 2])) for gd in (1, 0))
-        print(f"    {k:12s} | {len(g)} / {len(f)} ({ng_att} / {nf_att}) | {g.mean() if len(g) else float('nan'):.3f} / "
-              f"{f.mean() if len(f) else float('nan'):.3f} | {auc(g, f):.3f} | {auc(adv_all[mg], adv_all[mf]):.3f}")
+        print(f"    {k:12s} | {mg.sum()} / {mf.sum()} ({ng_att} / {nf_att}) | {auc(adv_all[mg], adv_all[mf]):.3f} | "
+              f"{auc(q_all[mg], q_all[mf]):.3f}")
 
     if args.rollouts:
         policy_attempts(cfg, norm, ema, head, args.rollouts, args.seed)
@@ -281,6 +323,14 @@ def main(argv=None):
               f"{c3.mean():+.3f} (share > 0 {np.mean(c3 > 0):.2f}), xy mean {c2.mean():+.3f} (share > 0 "
               f"{np.mean(c2 > 0):.2f}); for reference, cos(demo chunk's xy motion, pod->pocket xy) "
               f"{c_demo.mean():+.3f}")
+    hold = np.flatnonzero((ch["z"] >= 1) & (ch["z"] <= 6))
+    hold = hold[torch.randperm(len(hold))[:args.n].numpy()]
+    if len(hold):
+        g2 = q_gradient(q_fn, s_all[hold], x_all[hold]).numpy() ** 2          # (n, H, A), normalised actions
+        share = g2.sum((0, 1)) / g2.sum()
+        print(f"    share of ||grad_a Q||^2 on the left arm's yaw, which only holds the case in stages 1-6 "
+              f"(n {len(hold)}): {share[3]:.3f} (uniform: {1 / len(share):.3f}); per action entry " +
+              " ".join(f"{v:.2f}" for v in share))
     return 0
 
 

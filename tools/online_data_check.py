@@ -27,7 +27,7 @@ import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from checkpoints import load_run
-from data import chunk_episodes, env_spec
+from data import chunk_episodes, env_spec, offline_demos
 from flowdpg import flow_terms, sq_norm
 from rollouts import make_policy, rollout
 
@@ -71,7 +71,7 @@ def main(argv=None):
     spec = env_spec(cfg)
     rng = np.random.default_rng(args.seed)
     pick = lambda idx: idx if len(idx) <= args.n else rng.choice(idx, args.n, replace=False)
-    demos = spec["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, getattr(cfg, "demo_disturbed", 0))
+    demos = offline_demos(cfg)
     off = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
     z_demo = np.abs(norm.z(off["obs"])).max()
     rows = [("D_off (demonstrations)", "all", *bc_loss(actor, norm, off, pick(np.arange(len(off["obs"]))), args.seed),
