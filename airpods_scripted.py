@@ -311,9 +311,11 @@ def demo_script(env: AirPodsEnv, noise: DemoNoise, rng: np.random.Generator, sta
 
 
 def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record: bool = True,
-             frame_cb=None, operator: Operator | None = None) -> dict:
+             frame_cb=None, operator: Operator | None = None, before_step=None) -> dict:
     """Roll out the scripted demonstrator (the expert, or `operator`) for one episode from reset(seed=seed).
-    Returns dict with arrays obs, actions, rewards, stages, next_stages (if record) and summary fields."""
+    Returns dict with arrays obs, actions, rewards, stages, next_stages (if record) and summary fields.
+    frame_cb(env, info) is called after reset and after each step; before_step(env, a, attempts) before each
+    step, with the script's attempt counters as they stand when it chose a."""
     noise = DemoNoise() if noise is None else noise
     obs, info = env.reset(seed=seed)
     rng = np.random.default_rng([seed, 12345])
@@ -325,6 +327,8 @@ def run_demo(env: AirPodsEnv, seed: int, noise: DemoNoise | None = None, record:
         frame_cb(env, info)
     for a in script:
         a = a.astype(np.float32)  # step exactly what is stored, so stored episodes replay bit-for-bit
+        if before_step:
+            before_step(env, a, stats)
         stage0 = info["stage"]
         obs2, r, terminated, truncated, info = env.step(a)
         if record:

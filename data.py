@@ -88,14 +88,23 @@ def airpods_demo_episodes(n, seed, data_dir="data", task="standard", noise=1.0, 
     episodes = []
     for e in range(len(d["episode_lengths"])):
         idx = np.flatnonzero(d["episode_ids"] == e)
-        stage = np.concatenate([d["stages"][idx], d["next_stages"][idx[-1:]]]).astype(np.int64)
-        o = np.concatenate([d["obs"][idx], d["obs"][idx[-1:]]])
-        if obs == "relative":
-            o = np.concatenate([o, airpods_env.relative_features(o)], 1)
-        episodes.append({"obs": o, "actions": d["actions"][idx],
-                         "stage": stage, "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
-                         "success": bool(d["episode_success"][e]), "operator": ops[e]})
+        episodes.append(airpods_episode(d["obs"][idx], d["actions"][idx], d["stages"][idx], d["next_stages"][idx],
+                                        d["episode_success"][e], ops[e], obs))
     return episodes
+
+
+def airpods_episode(states, actions, stages, next_stages, success, operator="expert", obs="state"):
+    """One demonstration as an episode of D_off, from the arrays the dataset file stores per step (the state
+    and stage before each action, and the stage after it; airpods_scripted.run_demo records the same).  The
+    final observation is taken to be the last stored one, with the final stage as its label."""
+    import airpods_env
+    stage = np.concatenate([stages, next_stages[-1:]]).astype(np.int64)
+    o = np.concatenate([states, states[-1:]])
+    if obs == "relative":
+        o = np.concatenate([o, airpods_env.relative_features(o)], 1)
+    return {"obs": o, "actions": actions, "stage": stage,
+            "progress": stage_time_progress(stage, len(airpods_env.STAGE_NAMES)),
+            "success": bool(success), "operator": operator}
 
 
 def airpods_spec(task, obs="state", max_steps=0):

@@ -33,3 +33,32 @@ def test_steered_chunk_moves_along_the_critic_gradient_by_c_times_the_chunk_norm
     d = steered_sampler(actor, head, T, 0.1, 1e-6, dims=(5, 6, 7))(s, x0) - plain        # right arm x, y, z only
     assert d[:, :, [0, 1, 2, 3, 4, 8, 9]].abs().max() == 0 and (d[:, :, 5:8].abs() > 0).all()
     torch.testing.assert_close(norm(d), 0.1 * norm(plain - x0), rtol=1e-4, atol=1e-6)
+
+
+def test_labelled_demos_replay_d_off_and_label_the_attempts(tmp_path):
+    """labelled_demos re-runs the run's demonstrator: on D_off's own seeds it gives D_off's episodes exactly
+    (data.airpods_demo_episodes), with one label row per step; a dataset it does not reproduce is refused."""
+    import types
+
+    import numpy as np
+    import pytest
+
+    import data
+    from tools.airpods_critic_check import KEYS, labelled_demos
+    cfg = types.SimpleNamespace(task="easy", demonstrators="mixed", operator_mix="1,1,1", demo_noise=1.0, obs="state")
+    own = data.airpods_demo_episodes(2, 0, str(tmp_path), "easy", demonstrators="mixed")
+    eps, lab, vec = labelled_demos(cfg, [0, 1], check=own)
+    for e, d in zip(eps, own):
+        assert e["operator"] == d["operator"] and e["success"] == d["success"]
+        for k in ("obs", "actions", "stage", "progress"):
+            np.testing.assert_array_equal(e[k], d[k])
+    n = sum(len(d["actions"]) for d in own)
+    assert lab.shape == (n, 3) and vec.shape == (n, 3)
+    assert set(np.unique(lab[:, 0])) <= set(range(-1, len(KEYS))) and (lab[:, 0] >= 0).any()
+    # every labelled attempt is one serial number with one outcome; vec is set exactly while a pod is held
+    for s in np.unique(lab[lab[:, 0] >= 0, 2]):
+        assert len(np.unique(lab[lab[:, 2] == s, 1])) == 1
+    assert np.isfinite(vec).all(1).any() and np.isnan(vec).all(1).any()
+    bad = [dict(own[0], actions=own[0]["actions"] + 1e-3), own[1]]
+    with pytest.raises(ValueError, match="departs from the dataset"):
+        labelled_demos(cfg, [0, 1], check=bad)

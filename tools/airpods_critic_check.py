@@ -42,11 +42,11 @@ import numpy as np
 import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv, relative_features
-from airpods_scripted import DemoNoise, demo_script, draw_operator
+from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
+from airpods_scripted import DemoNoise, draw_operator, run_demo
 from checkpoints import load_run
 from config import flowdpg_cfg
-from data import chunk_episodes, env_spec, offline_demos, operator_mix, stage_time_progress
+from data import airpods_episode, chunk_episodes, env_spec, offline_demos, operator_mix
 from dit import sample_actions
 from flowdpg import adaptive_shift, flow_terms, project_clean_action, q_gradient, update_direction_cosine
 from rollouts import evaluate, make_policy, rollout
@@ -68,14 +68,10 @@ def labelled_demos(cfg, seeds, check=None):
     mix = operator_mix(cfg)
     for e, seed in enumerate(seeds):
         op = draw_operator(seed, mix) if mixed else None
-        _, info0 = env.reset(seed=int(seed))
-        stats, seg, held, ok, vec, obs, acts, stage = {}, [], [], [], [], [env._state_vector()], [], [info0["stage"]]
-        last, prev, info = None, {}, {"success": False}
-        for i, a in enumerate(demo_script(env, DemoNoise.scaled(cfg.demo_noise),
-                                          np.random.default_rng([int(seed), 12345]), stats, op)):
-            a = a.astype(np.float32)
-            if check is not None and (i >= len(check[e]["actions"]) or not np.array_equal(a, check[e]["actions"][i])):
-                raise ValueError(f"replay of demonstration {e} departs from the dataset at step {i}: regenerate it")
+        seg, held, ok, vec, last, prev = [], [], [], [], None, {}
+
+        def before_step(env, a, stats):
+            nonlocal last, prev
             for k, c in stats.items():                  # the attempt counter incremented last is the running one
                 if not k.endswith("_ok") and c != prev.get(k, 0):
                     last = (k, c)
@@ -86,22 +82,13 @@ def labelled_demos(cfg, seeds, check=None):
             held.append(pod)
             vec.append(env.slot_world(pod[-1])[0] - env.body_pose(pod)[0] if pod in ("pod_R", "pod_L")
                        else np.full(3, np.nan))
-            _, _, term, trunc, info = env.step(a)
-            acts.append(a)
-            obs.append(env._state_vector())
-            stage.append(info["stage"])
-            if term or trunc:
-                break
+
+        r = run_demo(env, int(seed), DemoNoise.scaled(cfg.demo_noise), operator=op, before_step=before_step)
+        if check is not None and not np.array_equal(r["actions"], check[e]["actions"]):
+            raise ValueError(f"replay of demonstration {e} departs from the dataset: regenerate it")
+        episodes.append(airpods_episode(r["obs"], r["actions"], r["stages"], r["next_stages"], r["success"],
+                                        r["operator"], cfg.obs))
         n = len(seg)
-        if check is not None and n != len(check[e]["actions"]):
-            raise ValueError(f"replay of demonstration {e} has {n} steps, the dataset {len(check[e]['actions'])}")
-        o = np.asarray(obs[:-1] + obs[-2:-1], np.float32)   # as the dataset file: the last state stands for the end
-        if cfg.obs == "relative":
-            o = np.concatenate([o, relative_features(o)], 1)
-        stage = np.asarray(stage, np.int64)
-        episodes.append({"obs": o, "actions": np.asarray(acts), "stage": stage,
-                         "progress": stage_time_progress(stage, len(STAGE_NAMES)), "success": bool(info["success"]),
-                         "operator": op.name if op else "expert"})
         lab, start = np.full((n, 3), -1, np.int64), 0
         for i in range(1, n + 1):
             if i == n or seg[i] != seg[start]:
