@@ -62,3 +62,24 @@ def test_labelled_demos_replay_d_off_and_label_the_attempts(tmp_path):
     bad = [dict(own[0], actions=own[0]["actions"] + 1e-3), own[1]]
     with pytest.raises(ValueError, match="departs from the dataset"):
         labelled_demos(cfg, [0, 1], check=bad)
+
+
+def test_random_steer_has_the_same_size_in_a_direction_independent_of_the_critic():
+    """--steer-random, the control of check (e): the shift keeps c ||a - x0|| but its direction comes from the
+    generator, not from grad_a Q: two critics give the same shift, two generator seeds different ones."""
+    torch.manual_seed(0)
+    actor = VelocityField(DiTConfig(horizon=H, action_dim=A, state_dim=S, dim=32, depth=1, heads=2)).eval()
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    h1, h2 = (ValueHead(S, H * A, IQLConfig(hidden=8, layers=1)) for _ in range(2))
+    s, x0 = torch.randn(B, S), torch.randn(B, H, A)
+    plain = sample_actions(actor, s, T, x0=x0)
+    shift = lambda head, seed: steered_sampler(actor, head, T, 0.1, 1e-6, random_gen=torch.Generator().manual_seed(
+        seed))(s, x0) - plain
+    norm = lambda x: x.flatten(1).norm(dim=1)
+    torch.testing.assert_close(norm(shift(h1, 3)), 0.1 * norm(plain - x0), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(shift(h1, 3), shift(h2, 3))
+    assert not torch.allclose(shift(h1, 3), shift(h1, 4))
+    grad = steered_sampler(actor, h1, T, 0.1, 1e-6)(s, x0) - plain
+    assert not torch.allclose(grad, shift(h1, 3), atol=1e-3)

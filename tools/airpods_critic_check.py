@@ -32,7 +32,10 @@ is kept, and the normaliser, it prints:
       critic's gradient, a + Delta, Delta = C ||a - x0|| g / (||g|| + eps), g = grad_a min_i Q(s, a): Eq.
       (adaptive)'s shift with u = a - x0, applied at deployment instead of distilled.  C = 0 is the run's own
       policy.  --steer-dims right-xyz (left-xyz, grippers) shifts only those action entries; --steer-actor
-      bc_offline steers the run's BC policy with the --phase critic instead.  This is a
+      bc_offline steers the run's BC policy with the --phase critic instead (--steer-actor-run: that phase of
+      another run of the same data, e.g. a BC policy steered by a critic trained in a separate run);
+      --steer-random shifts each chunk by the same norm along a random direction (g ~ N(0, I)), the control
+      that tells a helpful or harmful gradient from a policy that any small shift hurts.  This is a
       diagnostic of the critic, not a method: FlowDPG's policy stays a pure ODE solve.
 """
 import argparse
@@ -140,16 +143,20 @@ def policy_attempts(cfg, norm, actor, head, n, seed):
               f"{mq(ga):.3f} / {mq(fa):.3f} | {auc(ga, fa):.3f} | {auc(g20, f20):.3f}")
 
 
-def steered_sampler(actor, head, ode_steps, c, eps, dims=None):
+def steered_sampler(actor, head, ode_steps, c, eps, dims=None, random_gen=None):
     """(e) The deployed chunk shifted along the critic's action gradient: sampler(s, x0) -> a + Delta with
     Delta = c ||a - x0|| g / (||g|| + eps) (flowdpg.adaptive_shift), g = grad_a min_i Q(s, a) restricted to
-    the action entries dims (None: all).  c = 0 returns the ODE solve unchanged."""
+    the action entries dims (None: all).  c = 0 returns the ODE solve unchanged.  random_gen (a
+    torch.Generator): g ~ N(0, I) from it instead, the same shift's size in a random direction."""
     def sampler(s, x0):
         with torch.no_grad():
             a = sample_actions(actor, s, ode_steps, x0=x0)
         if c == 0:
             return a
-        g = q_gradient(lambda s_, a_: head.q_min(s_, a_), s, a)
+        if random_gen is not None:
+            g = torch.randn(a.shape, generator=random_gen, dtype=a.dtype).to(a.device)
+        else:
+            g = q_gradient(lambda s_, a_: head.q_min(s_, a_), s, a)
         if dims is not None:
             keep = torch.zeros(a.shape[-1], dtype=a.dtype, device=a.device)
             keep[list(dims)] = 1
@@ -162,14 +169,17 @@ STEER_DIMS = {"all": None, "right-xyz": (5, 6, 7), "left-xyz": (0, 1, 2), "gripp
 # (airpods_env: left arm dx, dy, dz, dyaw, grip, then the right arm's)
 
 
-def steer_table(cfg, norm, actor, head, cs, n, dims):
-    """(e) Overall, Avg and per-stage success of the deployed policy with its chunks steered by c, for each c."""
+def steer_table(cfg, norm, actor, head, cs, n, dims, random_dir=False):
+    """(e) Overall, Avg and per-stage success of the deployed policy with its chunks steered by c, for each c
+    (random_dir: along random directions instead of grad_a Q)."""
     spec = env_spec(cfg)
-    print(f"(e) deployment steered along grad_a Q ({dims} action entries), {n} episodes each, the run's "
-          f"evaluation seeds: c | Overall | Avg | {' | '.join(spec['stage_names'])}")
+    print(f"(e) deployment steered along {'random directions' if random_dir else 'grad_a Q'} ({dims} action "
+          f"entries), {n} episodes each, the run's evaluation seeds: c | Overall | Avg | "
+          f"{' | '.join(spec['stage_names'])}")
     out = {}
     for c in cs:
-        sampler = steered_sampler(actor, head, cfg.ode_steps, c, cfg.eps, STEER_DIMS[dims])
+        gen = torch.Generator().manual_seed(cfg.seed + 4242) if random_dir else None
+        sampler = steered_sampler(actor, head, cfg.ode_steps, c, cfg.eps, STEER_DIMS[dims], gen)
         res, _ = evaluate(spec, make_policy(actor, norm, cfg, torch.Generator().manual_seed(cfg.seed), sampler),
                           n, cfg.seed)
         out[c] = res
@@ -200,6 +210,9 @@ def main(argv=None):
     p.add_argument("--steer-dims", choices=sorted(STEER_DIMS), default="all")
     p.add_argument("--steer-actor", default=None, metavar="PHASE",
                    help="(e) steer this phase's deployed actor (e.g. bc_offline) with --phase's critic")
+    p.add_argument("--steer-actor-run", default=None, metavar="RUN",
+                   help="(e) take --steer-actor's policy from this run (the same data and seed) instead")
+    p.add_argument("--steer-random", action="store_true", help="(e) shift along random directions (the control)")
     args = p.parse_args(argv)
     if args.steer is not None and (args.steer_episodes < 1 or not all(np.isfinite(c) and c >= 0 for c in args.steer)):
         raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {args.steer} and "
@@ -209,9 +222,21 @@ def main(argv=None):
     if cfg.method == "bc":
         print("note: a BC run trains no critic; its critics are the initial weights")
     if args.steer is not None:                  # (e) alone: it is the slow part (an evaluation per C)
-        actor = load_run(args.run, args.steer_actor)[2] if args.steer_actor else ema
-        print(f"(e) the {args.steer_actor or args.phase} policy, steered by the {args.phase} critic")
-        steer_table(cfg, norm, actor, head, args.steer, args.steer_episodes, args.steer_dims)
+        if args.steer_actor_run and not args.steer_actor:
+            raise ValueError("--steer-actor-run needs --steer-actor PHASE")
+        src = args.steer_actor_run or args.run
+        if args.steer_actor:
+            acfg, anorm, actor = load_run(src, args.steer_actor)[:3]
+            same = ("env", "task", "obs", "demonstrators", "operator_mix", "n_demos", "seed", "horizon")
+            if any(getattr(acfg, k, None) != getattr(cfg, k, None) for k in same) or not all(
+                    np.array_equal(getattr(anorm, f), getattr(norm, f)) for f in ("obs_mean", "obs_std", "act_low")):
+                raise ValueError(f"{src} and {args.run} differ in data, seed or horizon ({', '.join(same)}) or in "
+                                 f"their normaliser: the critic must see the actor's inputs")
+        else:
+            actor = ema
+        print(f"(e) the {args.steer_actor or args.phase} policy of {src}, steered by the {args.phase} critic of "
+              f"{args.run}")
+        steer_table(cfg, norm, actor, head, args.steer, args.steer_episodes, args.steer_dims, args.steer_random)
         return 0
     if args.held_out:
         seeds = HELD_OUT_SEED0 + np.arange(args.held_out)
