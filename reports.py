@@ -268,7 +268,8 @@ def summarize_dir(base):
     return summarize_runs([os.path.join(base, d) for d in runs], base)
 
 
-SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed")   # fields that do not name a variant
+# fields that do not name a variant: where and how a run ran, and the Table q2 trials, which train nothing
+SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
 def summarize_runs(seed_groups, out_dir):

@@ -187,12 +187,15 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
         return str(d)
     groups = [",".join([run(f"bc{sd}", sd, {"BC": bc}, method="bc"), run(f"fd{sd}", sd, {"FlowDPG (offline)": fd}),
                         run(f"a0{sd}", sd, {"FlowDPG (offline)": a0}, alpha=0.0),
-                        run(f"on{sd}", sd, {"FlowDPG (offline)": fd, "FlowDPG (+online)": on}, n_on=7)])
+                        run(f"on{sd}", sd, {"FlowDPG (offline)": fd, "FlowDPG (+online)": on}, n_on=7),
+                        # an online branch; seed 0's also skipped Table q2, which names no variant
+                        run(f"wh{sd}", sd, {"FlowDPG (offline)": fd, "FlowDPG (+online)": on - 0.1}, n_on=7,
+                            online_execute=0, **({"disturbance_trials": 0} if sd == 0 else {}))])
               for sd, bc, fd, a0, on in ((0, 0.2, 0.5, 0.3, 0.6), (1, 0.4, 0.4, 0.38, 0.5))]
     out = str(tmp_path / "sum")
     per_seed = evaluate.main(["summarize", *groups, "--out", out])
     assert [list(r) for r in per_seed] == [["BC", "FlowDPG (offline)", "FlowDPG (offline) [alpha=0.0]",
-                                            "FlowDPG (+online)"]] * 2
+                                            "FlowDPG (+online)", "FlowDPG (+online) [online_execute=0]"]] * 2
     text = open(os.path.join(out, "summary.md")).read()
     assert "| FlowDPG (offline) [alpha=0.0] | 30 / 38 | 34.0 ± 5.7 | +10 / -2 | +4.0 ± 8.5 |" in text
     assert "| FlowDPG (+online) | 60 / 50 | 55.0 ± 7.1 | +40 / +10 | +25.0 ± 21.2 |" in text
