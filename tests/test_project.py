@@ -138,3 +138,14 @@ def test_import_graph_runs_one_way():
         text = open(os.path.join(ROOT, "tools", f"{t}.py")).read()
         assert not re.search(r"^\s*(from tools|import tools|from \.)", text, re.M), t
         assert not re.search(r"^\s*(from|import) (" + "|".join(tools) + r")\b", text, re.M), t
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(ROOT, ".git")), reason="not a git checkout")
+def test_results_record_the_full_commit_and_refuse_an_unknown_one():
+    """tools.results keeps the full 40-digit hash whatever form --commit takes, and refuses a commit the
+    repository does not hold, so a recorded table always names a commit a reader can check out."""
+    head = results.full_commit()
+    assert re.fullmatch(r"[0-9a-f]{40}", head)
+    assert results.full_commit(head[:7]) == head
+    with pytest.raises(SystemExit, match="not a commit"):
+        results.full_commit("0" * 12)

@@ -32,9 +32,13 @@ def cpu_model():
     return platform.processor() or platform.machine()
 
 
-def head_commit():
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
+def full_commit(rev="HEAD"):
+    """The full 40-digit hash of a commit of this repository (a short hash or HEAD as given to --commit)."""
+    out = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"], cwd=ROOT,
+                         capture_output=True, text=True)
+    if not out.stdout.strip():
+        raise SystemExit(f"results: {rev!r} is not a commit of this repository")
+    return out.stdout.strip()
 
 
 def load(name):
@@ -60,7 +64,7 @@ def record(name, stem, command, title, wall_s=None, commit=None, note=None, code
     if not os.path.exists(stem + ".md"):
         raise SystemExit(f"results: {stem}.md not found: pass a finished table's path without its ending")
     text = open(stem + ".md").read().strip()
-    res = {"title": title, "command": command, "commit": commit or head_commit(), "cpu": cpu_model(),
+    res = {"title": title, "command": command, "commit": full_commit(commit or "HEAD"), "cpu": cpu_model(),
            "date": datetime.date.today().isoformat(), "wall_s": wall_s, "note": note,
            "text": f"```\n{text}\n```" if code else text,
            "data": json.load(open(stem + ".json")) if os.path.exists(stem + ".json") else None}
