@@ -8,6 +8,7 @@ config.json); nothing in this file imports the trainer.
 import dataclasses
 import os
 import queue
+import signal
 import threading
 import time
 from types import SimpleNamespace
@@ -214,25 +215,26 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
     """Worker process: roll out the latest synced policy forever, sending each batch of episodes back.
     A None in the inbox stops it; so does the learner's death (``exit_with_parent``) and Ctrl-C."""
     threading.Thread(target=exit_with_parent, args=(learner_pid,), daemon=True).start()
+    # Ctrl-C reaches the whole process group, and the learner stops on it too: leave at once.  A
+    # KeyboardInterrupt would not do: raised inside a physics callback (pymunk's collision handlers run through
+    # cffi), it is printed with a traceback and swallowed, and the rollout goes on.
+    signal.signal(signal.SIGINT, lambda *_: os._exit(0))
     outbox.cancel_join_thread()               # at exit, do not wait for episodes the learner will never read
     torch.set_num_threads(1)
     cfg = SimpleNamespace(**{**cfg_dict, "device": "cpu"})
     spec, norm = env_spec(cfg), Normalizer(**norm_dict)
     actor = VelocityField(DiTConfig(**state["dit"])).eval()
     gen, n = torch.Generator().manual_seed(seed0), 0
-    try:
-        while True:
-            while not inbox.empty() or state is None:
-                state = inbox.get()
-                if state is None:
-                    return
-            actor.load_state_dict(state["weights"])
-            episodes = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True),
-                               [seed0 + n + i for i in range(cfg.rollout_episodes)])
-            n += len(episodes)
-            outbox.put(episodes)
-    except KeyboardInterrupt:                 # Ctrl-C reaches the whole process group: the learner stops us too
-        return
+    while True:
+        while not inbox.empty() or state is None:
+            state = inbox.get()
+            if state is None:
+                return
+        actor.load_state_dict(state["weights"])
+        episodes = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True),
+                           [seed0 + n + i for i in range(cfg.rollout_episodes)])
+        n += len(episodes)
+        outbox.put(episodes)
 
 
 class RolloutWorker:
