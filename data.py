@@ -161,9 +161,8 @@ def operator_mix(cfg):
 def offline_demos(cfg):
     """D_off's episodes for a run's config (a Config or the saved namespace of an older run, whose missing
     fields take their defaults)."""
-    g = lambda name, default: getattr(cfg, name, default)
-    return env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise, g("demo_disturbed", 0),
-                                  g("demonstrators", "expert"),
+    return env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise,
+                                  getattr(cfg, "demo_disturbed", 0), getattr(cfg, "demonstrators", "expert"),
                                   operator_mix(cfg))
 
 
