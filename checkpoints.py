@@ -132,8 +132,8 @@ class Logger:
 
 
 def save_policy(path, agent, norm, cfg, eval_results):
-    """policy_<phase>.pt: what --eval-only and --disturbance-table need (see load_policy).  The actor saved is
-    the deployed one, agent.policy (the EMA of the weights where there is one)."""
+    """policy_<phase>.pt: what `evaluate.py policy` and `evaluate.py disturbances` need (see load_policy).  The
+    actor saved is the deployed one, agent.policy (the EMA of the weights where there is one)."""
     torch.save({"actor": agent.policy.state_dict(), "head": agent.head.state_dict(), "method": agent.method,
                 "extra": extra_state_dict(agent.extra),
                 "normalizer": {k: torch.from_numpy(np.asarray(v)) for k, v in dataclasses.asdict(norm).items()},
@@ -162,8 +162,9 @@ def load_policy(path):
         raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})") from None
     cfg = SimpleNamespace(**{**vars(saved), "device": "cpu"})
     if st.get("method", "bc") in BASELINES:
-        raise ValueError(f"{path} is a {st['method']} policy: --eval-only and --disturbance-table evaluate the flow "
-                         f"methods' policies (bc, flowdpg, bptt, adjoint); a baseline is evaluated by its run")
+        raise ValueError(f"{path} is a {st['method']} policy: `evaluate.py policy` and `evaluate.py disturbances` "
+                         f"evaluate the flow methods' policies (bc, flowdpg, bptt, adjoint); a baseline is evaluated "
+                         f"by its run")
     actor = VelocityField(DiTConfig(horizon=cfg.horizon, action_dim=len(norm.act_low), state_dim=len(norm.obs_mean),
                                     dim=cfg.dit_dim, depth=cfg.dit_depth, heads=cfg.dit_heads))
     actor.load_state_dict(st["actor"])

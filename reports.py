@@ -1,6 +1,6 @@
 """Reports of a run: the plots (training curves, toy rollouts, stage coverage, values along a rollout), the
 tables in the paper's layouts (Table main_airpods per run and over seeds, Table q2_disturbance) as
-Markdown/CSV/JSON, and the seed summaries of --summarize.
+Markdown/CSV/JSON, and the seed summaries of `evaluate.py summarize`.
 """
 import csv
 import json
@@ -260,7 +260,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
 
 
 def summarize_dir(base):
-    """--summarize DIR: the seeds table of finished runs DIR/s<seed>/ (run separately, e.g. in parallel)."""
+    """`evaluate.py summarize DIR`: the seeds table of finished runs DIR/s<seed>/ (run separately, e.g. in parallel)."""
     runs = sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
                   and os.path.exists(os.path.join(base, d, "results.json"))) if os.path.isdir(base) else []
     if not runs:
@@ -273,10 +273,10 @@ SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "di
 
 
 def summarize_runs(seed_groups, out_dir):
-    """--summarize RUN[,RUN ...] per seed: the seeds table of runs made one method per folder.  Each argument is
-    one seed: its folders' results.json rows are merged, in the order given.  A row name met again keeps both:
-    identical results (an offline phase re-evaluated in a resumed copy) are kept once; otherwise the later one
-    is named by the config fields in which its run differs from the earlier one's (e.g. "FlowDPG (offline)
+    """`evaluate.py summarize RUN[,RUN ...]` per seed: the seeds table of runs made one method per folder.  Each
+    argument is one seed: its folders' results.json rows are merged, in the order given.  A row name met again
+    keeps both: identical results (an offline phase re-evaluated in a resumed copy) are kept once; otherwise the
+    later one is named by the config fields in which its run differs from the earlier one's (e.g. "FlowDPG (offline)
     [alpha=0.0]").  Every seed must give the same rows, and its folders the same seed, env, task and episodes."""
     per_seed, seeds, env_of = [], [], None
     for group in seed_groups:

@@ -183,7 +183,7 @@ def disturbance_table(spec, actors, norm, cfg, n, run):
 
 
 def disturbance_table_of_run(run, n):
-    """--disturbance-table RUN: Table q2_disturbance for every policy a finished run saved, of BC (its own
+    """`evaluate.py disturbances RUN`: Table q2_disturbance for every policy a finished run saved, of BC (its own
     column) and of FlowDPG offline and +online (the paper's two columns and their Δ), so that a run of one
     method (--method bc, or FlowDPG with --n-on 0) gets its table too."""
     names = {"BC": "policy_bc_offline.pt", "Offline": "policy_flowdpg_offline.pt",
@@ -195,7 +195,7 @@ def disturbance_table_of_run(run, n):
     cfg, norm, _ = next(iter(loaded.values()))
     spec = env_spec(cfg)
     if "make_disturbed" not in spec:
-        raise ValueError(f"--disturbance-table needs an env with disturbances (airpods), not {cfg.env}")
+        raise ValueError(f"`evaluate.py disturbances` needs an env with disturbances (airpods), not {cfg.env}")
     return disturbance_table(spec, {k: v[2] for k, v in loaded.items()}, norm, cfg, n or cfg.disturbance_trials, run)
 
 

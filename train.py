@@ -553,12 +553,16 @@ def main(argv=None):
 
 
 def run_cli(entry):
-    """A command-line entry point: errors in one line, Ctrl-C keeps the last checkpoint (train.py, tables.py,
-    evaluate.py)."""
+    """A command-line entry point (train.py, tables.py, evaluate.py): bad input (a ValueError, a missing or corrupt
+    file) is one line on stderr and exit code 2, as argparse's own errors; a loss that became NaN or Inf is one
+    line and exit code 1; Ctrl-C keeps the last checkpoint."""
     try:
         entry()
         distributed.shutdown()
-    except (ValueError, FloatingPointError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except FloatingPointError as e:
         sys.exit(f"error: {e}")
     except KeyboardInterrupt:
         sys.exit("interrupted: the last checkpoint is kept; rerun with --resume to continue")

@@ -192,3 +192,18 @@ def test_bad_evaluate_input_gets_one_line_message(argv, msg, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and msg in err, err
+
+
+@pytest.mark.parametrize("argv,msg", [(["summarize", "no/such/folder"], "no/such/folder"),
+                                      (["policy", "CORRUPT"], "is not a saved policy")])
+def test_missing_folder_and_corrupt_policy_exit_2_in_one_line(argv, msg, tmp_path, capsys):
+    """Bad input found after parsing (a folder that is not there, a file that is not a policy) is one line on
+    stderr and exit code 2, as the parser's own errors (train.run_cli)."""
+    corrupt = tmp_path / "policy_bc_offline.pt"
+    corrupt.write_bytes(b"not a torch file")
+    argv = [str(corrupt) if a == "CORRUPT" else a for a in argv]
+    with pytest.raises(SystemExit) as e:
+        train.run_cli(lambda: evaluate.main(argv))
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error: ") and msg in err, err

@@ -149,3 +149,46 @@ def test_results_record_the_full_commit_and_refuse_an_unknown_one():
     assert results.full_commit(head[:7]) == head
     with pytest.raises(SystemExit, match="not a commit"):
         results.full_commit("0" * 12)
+
+
+FOREIGN_FLAGS = {"--help",                               # argparse's own
+                 "--standalone", "--nproc_per_node",     # torchrun's
+                 "--verify", "--quiet",                  # git rev-parse's (tools/results.py)
+                 "--flag", "--no-flag"}                  # config.setting's docstring: the pattern, not a flag
+
+
+def defined_flags():
+    """Every flag the project's command lines define: Config's generated ones (booleans also --no-X) and each
+    literal add_argument("--x", ...) in the top-level modules and tools/."""
+    from config import Config, flag_of
+    out = set()
+    for f in Config.__dataclass_fields__.values():
+        out.add(flag_of(f))
+        if f.type is bool:
+            out.add("--no-" + flag_of(f)[2:])
+    for path in tracked("*.py"):
+        if path.startswith("tests/"):
+            continue
+        for node in ast.walk(ast.parse(open(os.path.join(ROOT, path)).read())):
+            if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument":
+                names = [a.value for a in node.args if isinstance(a, ast.Constant) and str(a.value).startswith("--")]
+                out.update(names)
+                if any(getattr(k.value, "attr", "") == "BooleanOptionalAction" for k in node.keywords):
+                    out.update("--no-" + n[2:] for n in names)
+    return out
+
+
+def test_every_flag_named_in_a_message_or_docstring_exists():
+    """A string in the code (a message, a docstring, a usage line) that names --some-flag names one that a command
+    line of the project defines (train.py, evaluate.py, tables.py, airpods_demos.py, tools/)."""
+    known, named = defined_flags() | FOREIGN_FLAGS, {}
+    for path in tracked("*.py"):
+        if path.startswith("tests/"):
+            continue
+        for node in ast.walk(ast.parse(open(os.path.join(ROOT, path)).read())):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str):
+                for flag in re.findall(r"(?<![\w-])--[a-z][a-z0-9_-]*[a-z0-9]", node.value):
+                    named.setdefault(flag, path)
+    assert {"--n-off", "--resume", "--x0-zero"} <= set(named) and "--n-off" in known
+    unknown = {f: p for f, p in named.items() if f not in known}
+    assert not unknown, f"flags named in the code that no command line defines: {unknown}"
