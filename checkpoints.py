@@ -19,7 +19,7 @@ import torch
 
 from baselines import METHODS as BASELINES
 from baselines import extra_state_dict, load_extra_state
-from config import Config, iql_cfg
+from config import RESUME_MAY_CHANGE, Config, iql_cfg
 from data import Normalizer
 from dit import DiTConfig, VelocityField
 from iql import ValueHead
@@ -102,10 +102,10 @@ def open_run_dir(run, cfg, defaults, resume):
     if resume and os.path.exists(path):
         saved = json.load(open(path))
         diff = {k: (saved.get(k, defaults[k]), v) for k, v in cfg.items()
-                if k not in ("resume", "run_dir", "data_dir", "device", "plots") and saved.get(k, defaults[k]) != v}
+                if k not in RESUME_MAY_CHANGE and saved.get(k, defaults[k]) != v}
         if diff:
             raise ValueError(f"--resume with a config that differs from {path}: {diff}")
-    elif resume:
+    elif resume:                                      # tables.py --resume: a variant that had not started yet
         print(f"[resume] {run} holds no run yet: starting a new one there")
     json.dump(cfg, open(path, "w"), indent=2)
 

@@ -9,7 +9,9 @@ config is built from a `Config` by `sub_config`.
 """
 import argparse
 import dataclasses
+import json
 import math
+import os
 import sys
 from dataclasses import dataclass, field, fields
 
@@ -297,18 +299,70 @@ def config_from(args):
                                        if getattr(args, f.name) is not None})
 
 
-def parse_args(argv=None):
-    """train.py's command line -> (Config, the parsed namespace: .seeds, .preset)."""
-    p = one_line_parser("train.py", "FlowDPG offline-to-online training (Algorithm alg:main). Every flag left out "
-                        "takes the preset's value, then Config's default.",
+# What --resume may change: what the finished phases did not read (where and how the run runs, what is
+# evaluated, plotted and logged, the online phase's budget).  Every other setting is the saved run's.
+RESUME_MAY_CHANGE = ("resume", "run_dir", "data_dir", "device", "threads", "plots", "eval_episodes",
+                     "disturbance_trials", "n_on", "log_every", "ckpt_every", "diag_every")
+
+
+def default_run_dir(cfg):
+    return cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
+
+
+def explicit_settings(args):
+    """{field: value} of the Config flags typed on the command line (the others are None: preset or default)."""
+    return {f.name: getattr(args, f.name) for f in fields(Config) if getattr(args, f.name) is not None}
+
+
+def resumed_config(run, explicit):
+    """--resume: the Config saved in run/config.json, with the typed flags `explicit` applied where they may
+    change (RESUME_MAY_CHANGE).  A flag that changes another setting is refused, naming it; a folder without a
+    saved run is refused.  A field newer than the saved run takes its default."""
+    path = os.path.join(run, "config.json")
+    if not os.path.isfile(path):
+        raise ValueError(f"--resume: {run} holds no run to continue (no config.json); leave out --resume to start "
+                         f"one there")
+    try:
+        saved = json.load(open(path))
+        cfg = Config(**{f.name: saved[f.name] for f in fields(Config) if f.name in saved})
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"--resume: {path} is not a readable run config ({type(e).__name__})") from None
+    changed = {k: v for k, v in explicit.items() if getattr(cfg, k) != v}
+    for name, value in changed.items():
+        if name not in RESUME_MAY_CHANGE:
+            raise ValueError(f"--resume: {flag_of(Config.__dataclass_fields__[name])} {value} differs from the run's "
+                             f"{getattr(cfg, name)} ({path}); on resume only " + ", ".join(
+                                 flag_of(Config.__dataclass_fields__[k]) for k in RESUME_MAY_CHANGE[1:])
+                             + " may change")
+    return dataclasses.replace(cfg, **{**changed, "resume": True, "run_dir": run}).validate()
+
+
+def print_config(cfg):
+    """--print-config: every resolved setting, one `--flag value` a line, in --help's order."""
+    for f in fields(Config):
+        print(f"{flag_of(f)} {getattr(cfg, f.name)}")
+
+
+def parse_args(argv=None, saved_resume=True):
+    """train.py's command line -> (Config, the parsed namespace: .seeds, .preset, .print_config).  With --resume
+    (and no --seeds) the Config is the run folder's saved one (resumed_config); saved_resume=False keeps the
+    typed one (tables.py, whose --resume covers many run folders, each checked against its config.json)."""
+    p = one_line_parser("train.py", "FlowDPG offline-to-online training (Algorithm alg:main). The defaults "
+                        "shown are the paper's (Config); --env applies its CPU preset over them, and every flag "
+                        "given applies over that. --print-config shows what a command will run. --resume "
+                        "continues a run folder with its saved settings.",
                         usage="python train.py [--env {toy,airpods}] [--method M] [--seeds S [S ...]] [--preset P] "
-                              "[FLAG ...]")
+                              "[--print-config] [FLAG ...]")
     p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="the CPU preset (default: the env's)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="several seeds, one after the other, and "
                    "their mean +- std")
+    p.add_argument("--print-config", action="store_true", help="print the resolved settings and exit")
     add_config_flags(p)
     args = p.parse_args(argv)
     try:
-        return config_from(args).validate(), args
+        cfg = config_from(args).validate()
+        if cfg.resume and saved_resume and not args.seeds:
+            cfg = resumed_config(default_run_dir(cfg), explicit_settings(args))
+        return cfg, args
     except ValueError as e:
         p.error(str(e))

@@ -104,7 +104,7 @@ def one_run(rest, flags, methods, seed, base, folder, log=None):
     if log:
         sys.stdout = open(log, "a", buffering=1)
         threading.Thread(target=exit_with_parent, args=(os.getppid(),), daemon=True).start()
-    cfg, _ = train.parse_args(rest + flags)
+    cfg, _ = train.parse_args(rest + flags, saved_resume=False)
     cfg = dataclasses.replace(cfg, seed=seed, run_dir=os.path.join(base, folder, f"s{seed}"), method=methods)
     print(f"\n[tables] seed {seed}: {folder} ({methods}{', ' + ' '.join(flags) if flags else ''}) -> {cfg.run_dir}")
     return train.run_one(cfg)
@@ -164,10 +164,10 @@ def main(argv=None):
         p.error("--table sets the methods and --seeds the seeds: drop --seed/--method")
     if args.jobs < 1:
         p.error(f"--jobs must be positive, got {args.jobs}")
-    cfg, train_args = train.parse_args(rest)               # every other flag checked before any work
+    cfg, train_args = train.parse_args(rest, saved_resume=False)    # every other flag checked before any work
     if cfg.env == "toy" and train_args.preset is None:
         rest = ["--preset", "toy-table", *rest]
-        cfg, _ = train.parse_args(rest)
+        cfg, _ = train.parse_args(rest, saved_resume=False)
     tables = TABLES if args.table == "all" else (args.table,)
     base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-table-{args.table}")
     runs, sources = table_runs(tables)

@@ -62,7 +62,21 @@ from checkpoints import (
     saved_evaluation,
     set_rng_state,
 )
-from config import NAMES, Config, baseline_cfg, flowdpg_cfg, iql_cfg, method_list, parse_args, sarm_rcfg, sub_config
+from config import (
+    NAMES,
+    Config,
+    baseline_cfg,
+    default_run_dir,
+    explicit_settings,
+    flowdpg_cfg,
+    iql_cfg,
+    method_list,
+    parse_args,
+    print_config,
+    resumed_config,
+    sarm_rcfg,
+    sub_config,
+)
 from data import (
     Normalizer,
     add_episodes,
@@ -450,7 +464,7 @@ def run_one(cfg):
                          f"and the methods must be flow methods (bc, flowdpg, bptt, adjoint): the baselines step "
                          f"their own optimisers and are not data-parallel")
     spec = env_spec(cfg)
-    run = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}-s{cfg.seed}")
+    run = default_run_dir(cfg)
     if WORLD.rank == 0:                                 # rank 0 alone writes the run folder and the log
         open_run_dir(run, dataclasses.asdict(cfg), dataclasses.asdict(Config()), cfg.resume)
     distributed.barrier()
@@ -543,10 +557,14 @@ def run_one(cfg):
 # ============================================================================ command line
 def main(argv=None):
     cfg, args = parse_args(argv)
+    if args.print_config:
+        return print_config(cfg)
     if args.seeds:
         base = cfg.run_dir or os.path.join("runs", f"{cfg.env}-{cfg.method}")
-        all_results = [run_one(dataclasses.replace(cfg, seed=s, run_dir=os.path.join(base, f"s{s}")))
-                       for s in args.seeds]
+        runs = [os.path.join(base, f"s{s}") for s in args.seeds]
+        cfgs = [resumed_config(r, explicit_settings(args)) if cfg.resume
+                else dataclasses.replace(cfg, seed=s, run_dir=r) for s, r in zip(args.seeds, runs)]
+        all_results = [run_one(c) for c in cfgs]
         summarize_seeds(all_results, env_spec(cfg), base, args.seeds, cfg.eval_episodes)
         return all_results
     return run_one(cfg)

@@ -1,5 +1,6 @@
 """train.py: a tiny real run (run folder contents), resume after a kill, bad input, bptt == adjoint update."""
 import copy
+import dataclasses
 import json
 import os
 import shutil
@@ -692,9 +693,8 @@ def test_resume_after_three_kills_is_exact(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
     ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
-    out = subprocess.run(cmd(ref, "--resume"), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert f"[resume] {ref} holds no run yet: starting a new one there" in out.stdout
     ck = lambda phase: os.path.join(run, f"ckpt_{phase}.pt")
     step = lambda phase: torch.load(ck(phase), weights_only=True)
     kills = [("mid-offline", lambda: 0 < step("flowdpg_offline")["step"] < 120),
@@ -805,3 +805,34 @@ def test_branch_online_reruns_the_online_phase_alone_from_the_offline_checkpoint
     with pytest.raises(ValueError, match="only the online phase's settings"):
         branch_online.main([src, str(tmp_path / "bad"), "--set", "alpha=0"])
     assert not os.path.exists(tmp_path / "bad")
+
+
+def test_resume_takes_the_saved_config_and_refuses_what_it_cannot_change(tmp_path, capsys):
+    """--resume reads the run folder's config.json: no flag needs typing again; a flag that changes what the
+    finished phases read is refused naming it; the evaluation and the online budget may change; a folder with
+    no run is an error (exit 2, one line)."""
+    run = str(tmp_path / "run")
+    saved, _ = train.parse_args(["--env", "airpods", "--n-off", "30", "--run-dir", run])
+    os.makedirs(run)
+    json.dump(dataclasses.asdict(saved), open(os.path.join(run, "config.json"), "w"))
+    cfg, _ = train.parse_args(["--resume", "--run-dir", run])
+    assert cfg == dataclasses.replace(saved, resume=True)
+    cfg, _ = train.parse_args(["--resume", "--run-dir", run, "--eval-episodes", "7", "--n-on", "5"])
+    assert (cfg.eval_episodes, cfg.n_on, cfg.n_off, cfg.env) == (7, 5, 30, "airpods")
+    for argv, msg in ((["--n-off", "40"], "--n-off 40 differs from the run's 30"),
+                      (["--alpha", "0.3"], "--alpha 0.3 differs from the run's 0.01"),
+                      ([], "holds no run to continue")):
+        folder = run if argv else str(tmp_path / "none")
+        with pytest.raises(SystemExit) as e:
+            train.parse_args(["--resume", "--run-dir", folder, *argv])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and msg in err, err
+
+
+def test_print_config_shows_the_preset_s_settings_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert train.main(["--env", "airpods", "--n-on", "7", "--print-config"]) is None
+    lines = capsys.readouterr().out.splitlines()
+    assert {"--horizon 10", "--n-off 24000", "--n-on 7", "--task easy", "--dit-dim 64"} <= set(lines), lines
+    assert len(lines) == len(dataclasses.fields(train.Config)) and not os.listdir(tmp_path)
