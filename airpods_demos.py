@@ -94,7 +94,9 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
     envs = {fam: AirPodsEnv(task=task, disturbance=fam) for fam in set(families)}   # None: the undisturbed env
     cols = {k: [] for k in _STEP_KEYS}
     ep_cols = {k: [] for k in _EP_KEYS}
+    from reports import progress_bar  # tqdm on a terminal; in a log, the lines below
     n_fired, t0, ops = 0, time.time(), []
+    bar = progress_bar(len(families), "[generate]", unit="episode") if verbose else None
     for e, fam in enumerate(families):
         seed = seed0 + e
         op = draw_operator(seed, mix) if demonstrators == "mixed" else None
@@ -120,10 +122,14 @@ def generate_dataset(out: str, episodes: int = 100, seed0: int = 0, noise: DemoN
         ep_cols["episode_lengths"].append(n)
         ep_cols["episode_success"].append(r["success"])
         ep_cols["episode_max_stage"].append(r["max_stage"])
-        if verbose and ((e + 1) % 10 == 0 or e + 1 == len(families)):
+        if bar is not None:
+            bar.update(1)
+        if bar is not None and bar.disable and ((e + 1) % 10 == 0 or e + 1 == len(families)):
             sr = np.mean(ep_cols["episode_success"])
             print(f"[generate] {e + 1}/{len(families)} episodes, success so far {sr:.0%}, "
                   f"{time.time() - t0:.0f}s elapsed", flush=True)
+    if bar is not None:
+        bar.close()
     arrays = {k: np.concatenate(v).astype(_STEP_KEYS[k][0]) for k, v in cols.items()}
     arrays.update({k: np.asarray(v, dtype=_EP_KEYS[k]) for k, v in ep_cols.items()})
     meta = dataset_metadata(noise, len(families), seed0, envs[None].task, demonstrators, mix)

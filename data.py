@@ -11,6 +11,7 @@ import math
 import os
 from dataclasses import dataclass
 
+import gymnasium
 import numpy as np
 import torch
 
@@ -113,12 +114,14 @@ def airpods_spec(task, obs="state", max_steps=0):
     if obs not in ("state", "relative"):
         raise ValueError(f"--obs must be state or relative for airpods, got {obs!r}")
     limit = max_steps or A.MAX_STEPS                  # --max-steps: the episodes' time limit (0: the env's own)
-    return dict(make=lambda: A.AirPodsEnv(obs_mode=obs, task=task, max_steps=limit),
+    env_id = {t: i for i, t in A.ENV_IDS.items()}[task]   # the envs come from Gymnasium's registry, as a user's
+    make = lambda **kw: gymnasium.make(env_id, obs_mode=obs, max_steps=limit, disable_env_checker=True, **kw)
+    return dict(make=make, gym_id=env_id,
                 demos=lambda n, seed, data_dir, noise=1.0, disturbed=0, demonstrators="expert", mix=(1, 1, 1):
                 airpods_demo_episodes(n, seed, data_dir, task, noise, obs, disturbed, demonstrators, mix),
                 stage_names=A.STAGE_NAMES, preset="airpods", time_in_obs=False,
                 # the env under one disturbance family (Table q2_disturbance); a rollout GIF
-                make_disturbed=lambda name: A.AirPodsEnv(obs_mode=obs, disturbance=name, task=task, max_steps=limit),
+                make_disturbed=lambda name: make(disturbance=name),
                 media=lambda ep, out, label: airpods_demos.rollout_gif(ep, out, label, task))
 
 
@@ -129,7 +132,7 @@ def toy_spec(task, obs="state", max_steps=0):
         raise ValueError(f"the toy has one difficulty; --task {task} is for --env airpods")
     if obs != "state":
         raise ValueError(f"the toy has one observation; --obs {obs} is for --env airpods")
-    return dict(make=toy_env.ToyEnv,
+    return dict(make=lambda: gymnasium.make(toy_env.ENV_ID, disable_env_checker=True), gym_id=toy_env.ENV_ID,
                 demos=lambda n, seed, data_dir, noise=1.0, disturbed=0, demonstrators="expert", mix=(1, 1, 1):
                 toy_demos(n, seed, noise, disturbed, demonstrators),
                 stage_names=toy_env.STAGE_NAMES, preset="toy", time_in_obs=True)

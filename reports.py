@@ -5,16 +5,25 @@ Markdown/CSV/JSON, and the seed summaries of `evaluate.py summarize`.
 import csv
 import json
 import os
+import sys
 import time
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 import toy_env
 from data import ENVS
 
 
 # ============================================================================ plots
+def progress_bar(total, desc, initial=0, unit="step"):
+    """A progress bar with an ETA (tqdm) when stdout is a terminal; otherwise a disabled one, whose calls do
+    nothing, so that logs and pipes get only the plain lines their callers print."""
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stdout, dynamic_ncols=True,
+                disable=not sys.stdout.isatty())
+
+
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend (imported on first use: training needs no matplotlib)."""
     import matplotlib

@@ -19,7 +19,7 @@ import torch
 from checkpoints import load_policy
 from data import Normalizer, env_spec
 from dit import DiTConfig, VelocityField, sample_actions
-from reports import write_disturbance_table, write_table
+from reports import progress_bar, write_disturbance_table, write_table
 
 
 # ============================================================================ policy, rollouts, evaluation
@@ -53,7 +53,7 @@ def reached_of(info):
     return np.array(info.get("stage_reached", info["stage_flags"]))
 
 
-def rollout(spec, policy, seeds):
+def rollout(spec, policy, seeds, desc=None):
     """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed open-loop); the
     stored actions are the executed ones, clipped to the env's action box, and "plan_starts" the steps at which
     a chunk was sampled."""
@@ -64,7 +64,7 @@ def rollout(spec, policy, seeds):
         episodes.append({"obs": [o], "actions": [], "stage": [info["stage"]], "progress": [progress_of(info, spec)],
                          "success": False, "return": 0.0, "flags": reached_of(info), "unstable": False,
                          "seed": int(sd), "plan_starts": []})
-    active = list(range(len(envs)))
+    active, bar = list(range(len(envs))), progress_bar(len(seeds), desc, unit="episode") if desc else None
     while active:
         chunks = policy(np.stack([episodes[i]["obs"][-1] for i in active]))
         still = []
@@ -89,7 +89,11 @@ def rollout(spec, policy, seeds):
                     break
             else:
                 still.append(i)
+        if bar is not None:
+            bar.update(len(active) - len(still))
         active = still
+    if bar is not None:
+        bar.close()
     for e in episodes:
         for k in ("obs", "actions", "stage", "progress"):
             e[k] = np.asarray(e[k], np.float32 if k in ("obs", "actions", "progress") else np.int64)
@@ -110,7 +114,7 @@ def evaluate(spec, policy, n, seed):
     over stages), Overall (end-to-end success), and the mean env return, over n fresh seeded episodes.
     Under a disturbance also: recovery (success among the episodes in which it fired) and the stage-level
     recovery of `stage_recovered`."""
-    episodes = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)])
+    episodes = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)], desc="[eval]")
     flags = np.array([e["flags"] for e in episodes], float)
     res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
     res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in episodes])),

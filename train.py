@@ -101,7 +101,7 @@ from flowdpg import (
     update_direction_cosine,
 )
 from iql import CriticObjective, ValueHead, update_targets
-from reports import summarize_seeds, write_run_plots, write_table
+from reports import progress_bar, summarize_seeds, write_run_plots, write_table
 from rollouts import RolloutWorker, disturbance_table, evaluate, make_policy, rollout
 from sarm import SARMConfig, train_sarm
 
@@ -375,15 +375,30 @@ def d_on_bc(ph, agent, cfg, k, n):
     return sq_norm(f["v_t"] - f["u_t"]).mean().item()
 
 
-def print_progress(ph, k, metrics):
+def progress_text(ph, metrics):
+    """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the cosine."""
     cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
     qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
-    acs = (f" actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else " critic warm-up") + \
+    acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") + \
         "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
                                                                 ("proj", "actor/proj_err", 3))
                 if key in metrics)
-    print(f"\r[{ph.name}] step {k}/{ph.n_steps}{acs}{qs}{cs}" + (f" D_on {len(ph.on_buf['s'])}" if ph.online else ""),
-          end="\n" if k == ph.n_steps else "", flush=True)
+    return acs + qs + cs + (f" D_on {len(ph.on_buf['s'])}" if ph.online else "")
+
+
+def report_progress(ph, bar, k, metrics, t0):
+    """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain line about
+    every twentieth of the phase, with the elapsed time and the time left."""
+    bar.update(k - bar.n)
+    if not bar.disable:
+        bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
+        return
+    every = max(1, ph.n_steps // 20)
+    if k // every != (k - 1) // every or k == ph.n_steps:
+        done, spent = k - ph.k0, time.time() - t0
+        left = spent / max(done, 1) * (ph.n_steps - k)
+        print(f"[{ph.name}] step {k}/{ph.n_steps}, {spent:.0f} s, {left:.0f} s left: {progress_text(ph, metrics)}",
+              flush=True)
 
 
 def save_phase(ph, agent, k):
@@ -415,7 +430,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     agent.actor_fwd, agent.critic_fwd = distributed.wrap(agent.actor), distributed.wrap(agent.critic_obj)
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     diagnose = cfg.env == "toy" and agent.method in ("flowdpg", "bptt", "adjoint") and WORLD.rank == 0
-    t0 = time.time()
+    t0, bar = time.time(), progress_bar(n_steps, f"[{name}]", ph.k0)
     try:
         for k in range(ph.k0 + 1, n_steps + 1):
             if online:
@@ -441,13 +456,14 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                 if online and ph.on_buf is not None and agent.method in ("bc", "flowdpg"):
                     metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0, **ph.d_on_metrics})
-                print_progress(ph, k, metrics)
+                report_progress(ph, bar, k, metrics, t0)
             if k % cfg.ckpt_every == 0 or k == n_steps:
                 save_phase(ph, agent, k)
         if WORLD.size > 1:
             distributed.check_in_sync([agent.actor, agent.head], name)
             print(f"[{name}] actor and critic weights identical on all {WORLD.size} ranks")
     finally:
+        bar.close()
         for w in ph.workers:
             w.stop()
         agent.actor_fwd = agent.critic_fwd = None

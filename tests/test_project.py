@@ -25,9 +25,9 @@ def test_readme_tables_are_the_committed_results():
     """Each README block between <!-- results:NAME --> markers is results/NAME.json rendered, so a number typed
     by hand fails; and the README quotes a table for each environment."""
     blocks = results.readme_blocks(open(os.path.join(ROOT, "README.md")).read())
-    assert {"toy_main", "airpods_main"} <= set(blocks), sorted(blocks)
+    assert {"toy_main", "airpods_main", "reproduces"} <= set(blocks), sorted(blocks)
     for name, body in blocks.items():
-        assert body == results.render(results.load(name)), f"README block {name} differs from results/{name}.json"
+        assert body == results.render_block(name), f"README block {name} differs from results/{name}.json"
     docs = open(os.path.join(ROOT, "docs", "results.md")).read()
     for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
         res = results.load(os.path.basename(path)[:-len(".json")])
@@ -192,3 +192,10 @@ def test_every_flag_named_in_a_message_or_docstring_exists():
     assert {"--n-off", "--resume", "--x0-zero"} <= set(named) and "--n-off" in known
     unknown = {f: p for f, p in named.items() if f not in known}
     assert not unknown, f"flags named in the code that no command line defines: {unknown}"
+
+
+def test_readme_is_short_and_links_the_paper():
+    text = open(os.path.join(ROOT, "README.md")).read()
+    assert len(text.splitlines()) <= 300
+    assert "https://flowdpg.github.io" in text and "@article{" in text
+    assert os.path.getsize(os.path.join(ROOT, "docs", "figures", "toy_rollouts.png")) > 10_000

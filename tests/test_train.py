@@ -1,8 +1,10 @@
 """train.py: a tiny real run (run folder contents), resume after a kill, bad input, bptt == adjoint update."""
 import copy
 import dataclasses
+import io
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -138,7 +140,7 @@ def test_resume_before_a_phase_checkpoint_logs_each_step_once(tmp_path):
     train.main(TINY + extra)
     assert os.path.exists(os.path.join(run, "results.md")) and not os.path.exists(os.path.join(run, "curves.png"))
     os.remove(os.path.join(run, "ckpt_flowdpg_online.pt"))           # as if killed before its first checkpoint
-    train.main(WITH_PLOTS + extra + ["--resume"])                    # --no-plots may change on resume
+    train.main(["--resume", "--plots", "--run-dir", run])            # the saved config; --plots may change
     steps = [r["step"] for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
     assert steps == [5, 10]
     assert os.path.getsize(os.path.join(run, "curves.png")) > 0
@@ -836,3 +838,41 @@ def test_print_config_shows_the_preset_s_settings_and_writes_nothing(tmp_path, c
     lines = capsys.readouterr().out.splitlines()
     assert {"--horizon 10", "--n-off 24000", "--n-on 7", "--task easy", "--dit-dim 64"} <= set(lines), lines
     assert len(lines) == len(dataclasses.fields(train.Config)) and not os.listdir(tmp_path)
+
+
+@pytest.mark.slow
+def test_the_readme_example_acts_with_a_saved_policy_in_its_own_loop(tmp_path):
+    """The README's "Use it on your task" code, run as it stands in a fresh python, on a policy a tiny run saved."""
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "bc", "--run-dir", run])
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    code = readme.split("<!-- example:own-loop -->")[1].split("```python\n")[1].split("```")[0]
+    assert "runs/toy-all-s0/policy_flowdpg_online.pt" in code and "gym.make(" in code
+    code = code.replace("runs/toy-all-s0/policy_flowdpg_online.pt", os.path.join(run, "policy_bc_offline.pt"))
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    last = out.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"(success|failure) after \d+ steps, stage \d", last), last
+
+
+def test_progress_bar_shows_on_a_terminal_and_stays_quiet_elsewhere(monkeypatch):
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+    for out, shown in ((Terminal(), True), (io.StringIO(), False)):
+        monkeypatch.setattr(sys, "stdout", out)
+        bar = reports.progress_bar(10, "[phase]")
+        assert bar.disable is not shown
+        bar.update(4)
+        bar.close()
+        text = out.getvalue()
+        assert ("[phase]" in text and "4/10" in text and "<" in text) is shown, text     # "<": the ETA
+
+
+@pytest.mark.slow
+def test_a_phase_logs_plain_progress_lines_when_stdout_is_not_a_terminal(tmp_path, capsys):
+    train.main(TINY + ["--method", "bc", "--n-off", "40", "--run-dir", str(tmp_path / "run")])
+    out = capsys.readouterr().out
+    lines = [l for l in out.splitlines() if l.startswith("[bc_offline] step")]
+    assert "\r" not in out and lines[-1].startswith("[bc_offline] step 40/40, ") and "s left: actor" in lines[-1]
+    assert 2 <= len(lines) <= 21, lines

@@ -75,6 +75,46 @@ def record(name, stem, command, title, wall_s=None, commit=None, note=None, code
     return res
 
 
+def overall(res, row):
+    """A row's mean end-to-end success (%) over the seeds a result holds (one seed: that run's)."""
+    d = res["data"]
+    runs = d["results"] if "results" in d else [d]
+    return 100 * sum(r[row]["success"] for r in runs) / len(runs)
+
+
+def reproduces():
+    """The README's "what reproduces here" table, from the result files: each of the paper's claims beside what
+    this code measured and the file it comes from."""
+    toy, air, q2, tab = (load(n) for n in ("toy_main", "airpods_main", "airpods_q2", "toy_table_main"))
+    n_toy, fd = len(toy["data"]["seeds"]), "FlowDPG (offline)"
+    bench = load("bench_updates")["text"]
+    bptt = dict(re.findall(r"T = (\d+): BPTT-DPG / FlowDPG actor update: time x([0-9.]+)", bench))
+    baselines = [r for r in tab["data"]["results"][0] if r not in ("BC (base)", fd, "FlowDPG (+online)")]
+    below = [r for r in baselines if overall(tab, r) < overall(tab, fd)]
+    delta = [100 * (f["+Online"]["recovery"] - f["Offline"]["recovery"]) for f in q2["data"].values()]
+    rows = [("FlowDPG (offline) above BC (Table 1)", "64 → 88 %",
+             f"toy, {n_toy} seeds: {overall(toy, 'BC'):.1f} → {overall(toy, fd):.1f} %; AirPods, seed 0: "
+             f"{overall(air, 'BC'):.0f} → {overall(air, fd):.0f} %", "toy_main, airpods_main"),
+            ("the online phase adds (Table 1)", "88 → 92 %",
+             f"toy: {overall(toy, fd):.1f} → {overall(toy, 'FlowDPG (+online)'):.1f} %; AirPods, seed 0: "
+             f"{overall(air, fd):.0f} → {overall(air, 'FlowDPG (+online)'):.0f} %", "toy_main, airpods_main"),
+            ("online RL recovers from disturbances (Table 2)", "+6 to +18 points per family",
+             "AirPods, seed 0: " + " / ".join(f"{d:+.0f}" for d in delta) + " points", "airpods_q2"),
+            ("FlowDPG above the seven baselines (Table 1)", "7 of 7",
+             f"toy table, {len(tab['data']['seeds'])} seeds: {len(below)} of {len(baselines)} below FlowDPG "
+             f"(offline) on the mean", "toy_table_main"),
+            ("no backprop through the ODE: an update costs about BC's (Sec. 3.2)", "one extra forward pass",
+             "BPTT-DPG / FlowDPG update time " + " / ".join(f"×{v}" for v in bptt.values()) + " at T = "
+             + " / ".join(bptt), "bench_updates")]
+    lines = ["| the paper's claim | paper | here | results/ |", "|---|---|---|---|"]
+    lines += [f"| {c} | {p} | {h} | {w} |" for c, p, h, w in rows]
+    return "\n".join(lines) + "\n"
+
+
+def render_block(name):
+    return reproduces() if name == "reproduces" else render(load(name))
+
+
 def readme_blocks(text):
     """{name: body} of the result blocks in a README's text."""
     return {m["name"]: m["body"] for m in BLOCK.finditer(text)}
@@ -91,11 +131,12 @@ def write_all():
         f.write("\n".join(doc))
     readme = os.path.join(ROOT, "README.md")
     text = open(readme).read()
-    missing = [n for n in readme_blocks(text) if not os.path.exists(os.path.join(RESULTS, f"{n}.json"))]
+    missing = [n for n in readme_blocks(text) if n != "reproduces" and not os.path.exists(os.path.join(RESULTS,
+                                                                                                 f"{n}.json"))]
     for n in missing:
         print(f"results: README block {n} has no results/{n}.json yet; left as it is")
-    new = BLOCK.sub(lambda m: m.group(0) if m["name"] in missing else m.group(1) + render(load(m["name"])) + m.group(4),
-                    text)
+    new = BLOCK.sub(lambda m: m.group(0) if m["name"] in missing else m.group(1) + render_block(m["name"])
+                    + m.group(4), text)
     with open(readme, "w") as f:
         f.write(new)
     print(f"results: docs/results.md ({len(names)} tables) and {len(readme_blocks(new))} README blocks written")
