@@ -137,6 +137,10 @@ class Config:
                                    "reproducible bit for bit; the worker ends with the learner)")
     rollout_workers: int = setting(1, "with --async-rollouts: worker processes, each its own seed stream", ">= 1")
     eval_episodes: int = setting(50, "evaluation episodes per policy", ">= 1")
+    eval_every: int = setting(0, "online phase: the learning curve, an evaluation of the policy each time D_on "
+                              "has this many more episodes, and at the phase's start and end (0: off)", ">= 0")
+    curve_episodes: int = setting(20, "episodes of each learning-curve evaluation (seeds apart from the final "
+                                  "evaluation's)", ">= 1")
     disturbance_trials: int = setting(50, "AirPods: Table q2_disturbance's trials per family (0: skip)", ">= 0")
     log_every: int = setting(50, "steps between metric lines", ">= 1", section="logging")
     diag_every: int = setting(100, "toy: steps between cos(FlowDPG update, BPTT-DPG gradient) checks", ">= 1")
@@ -302,7 +306,8 @@ def config_from(args):
 # What --resume may change: what the finished phases did not read (where and how the run runs, what is
 # evaluated, plotted and logged, the online phase's budget).  Every other setting is the saved run's.
 RESUME_MAY_CHANGE = ("resume", "run_dir", "data_dir", "device", "threads", "plots", "eval_episodes",
-                     "disturbance_trials", "n_on", "log_every", "ckpt_every", "diag_every")
+                     "disturbance_trials", "n_on", "log_every", "ckpt_every", "diag_every", "eval_every",
+                     "curve_episodes")
 
 
 def default_run_dir(cfg):

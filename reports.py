@@ -39,7 +39,9 @@ def plot_curves(metrics_path, out):
             "actor/q_disc", "diag/cos_flowdpg_bptt", "critic/v_mean", "critic/q_min_mean"]
     phases = [p for p in dict.fromkeys(r["phase"] for r in rows) if p != "sarm"]
     colors = {p: f"C{i}" for i, p in enumerate(phases)}
-    fig, axes = plt.subplots(2, 5, figsize=(20, 6.5))
+    fig, axes = plt.subplots(3, 4, figsize=(18, 9.5))
+    plot_learning_curve(axes.flat[-2], learning_curve(rows), colors)
+    axes.flat[-1].set_axis_off()
     for ax, key in zip(axes.flat, keys):
         if not any(key in r for r in rows):
             ax.text(0.5, 0.5, f"{key}\nnot logged in this run", ha="center", va="center", fontsize=9)
@@ -65,6 +67,38 @@ def plot_curves(metrics_path, out):
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def learning_curve(rows):
+    """{online phase: [(online episodes, success, Avg), ...]} from metrics.jsonl's rows (--eval-every)."""
+    out = {}
+    for r in rows:
+        if "curve/success" in r:
+            out.setdefault(r["phase"], []).append((r["curve/episodes"], r["curve/success"], r["curve/avg"]))
+    return out
+
+
+def write_learning_curve(run):
+    """curve.json in the run folder: {online phase: [[online episodes, success, Avg], ...]}."""
+    rows = [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl")) if l.strip()]
+    with open(os.path.join(run, "curve.json"), "w") as f:
+        json.dump(learning_curve(rows), f, indent=1)
+
+
+def plot_learning_curve(ax, curve, colors):
+    """End-to-end success of the policy against the online episodes collected, one line per online phase."""
+    if not curve:
+        ax.text(0.5, 0.5, "learning curve\nnot measured (--eval-every 0)", ha="center", va="center", fontsize=9)
+        ax.set_axis_off()
+        return
+    for phase, pts in curve.items():
+        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", ms=3, lw=1, color=colors.get(phase),
+                label=phase)
+    ax.set_title("learning curve: success of the deployed policy", fontsize=9)
+    ax.set_xlabel("online episodes collected", fontsize=8)
+    ax.set_ylabel("Overall, %", fontsize=8)
+    ax.set_ylim(-3, 103)
+    ax.legend(fontsize=7)
 
 
 def plot_toy_rollouts(results, policies, head, norm, out, v_label):

@@ -109,12 +109,17 @@ def stage_recovered(e):
     return bool(stage[d:].max() >= (before if stage[d] < before else before + 1))
 
 
-def evaluate(spec, policy, n, seed):
+EVAL_SEED_BASE = {"final": 10_000_000, "curve": 20_000_000}   # the two evaluation sets' env seeds, kept apart
+
+
+def evaluate(spec, policy, n, seed, kind="final"):
     """The paper's protocol (Sec. 4): per-stage success (stage reached, retries allowed), Avg (unweighted mean
-    over stages), Overall (end-to-end success), and the mean env return, over n fresh seeded episodes.
+    over stages), Overall (end-to-end success), and the mean env return, over n fresh seeded episodes (kind
+    "curve": the online learning curve's own set, EVAL_SEED_BASE).
     Under a disturbance also: recovery (success among the episodes in which it fired) and the stage-level
     recovery of `stage_recovered`."""
-    episodes = rollout(spec, policy, [10_000_000 + 1000 * seed + i for i in range(n)], desc="[eval]")
+    episodes = rollout(spec, policy, [EVAL_SEED_BASE[kind] + 1000 * seed + i for i in range(n)], desc=f"[{kind} eval]"
+                       if kind != "final" else "[eval]")
     flags = np.array([e["flags"] for e in episodes], float)
     res = {f"stage/{name}": flags[:, j].mean() for j, name in enumerate(spec["stage_names"])}
     res.update({"avg": float(flags.mean()), "success": float(np.mean([e["success"] for e in episodes])),

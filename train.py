@@ -101,7 +101,7 @@ from flowdpg import (
     update_direction_cosine,
 )
 from iql import CriticObjective, ValueHead, update_targets
-from reports import progress_bar, summarize_seeds, write_run_plots, write_table
+from reports import progress_bar, summarize_seeds, write_learning_curve, write_run_plots, write_table
 from rollouts import RolloutWorker, disturbance_table, evaluate, make_policy, rollout
 from sarm import SARMConfig, train_sarm
 
@@ -294,7 +294,7 @@ def start_phase(agent, name, cfg, n_steps, run, logger, deployed):
         if ph.done:
             return ph
     if cfg.resume:              # lines logged after the checkpoint (all of them where there was none) go again
-        logger.truncate(name, ph.k0)
+        logger.truncate(name, ph.k0 if ph.k0 else -1)
     return ph
 
 
@@ -341,6 +341,23 @@ def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm):
         ph.n_episodes += len(episodes)
         ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
                                                   cfg.oracle_reward, cfg.device, ph.name, cfg.online_execute == 0)
+
+
+def curve_point(ph, agent, cfg, spec, norm, logger, k):
+    """One point of the online learning curve: the policy as it would be deployed now (its EMA weights where
+    there is one, the deployment's x0 rule) on the curve's own episodes (rollouts.EVAL_SEED_BASE).  The
+    training's random streams are saved and restored around it, so the curve changes nothing it measures."""
+    streams = (torch.random.get_rng_state(), np.random.get_state(), random.getstate())
+    pol = copy.deepcopy(agent.policy).eval()
+    policy = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
+                         chunk_sampler(agent, pol, copy.deepcopy(agent.extra), cfg))
+    res, _ = evaluate(spec, policy, cfg.curve_episodes, cfg.seed, kind="curve")
+    torch.random.set_rng_state(streams[0])
+    np.random.set_state(streams[1])
+    random.setstate(streams[2])
+    logger.log(ph.name, k, {"curve/episodes": ph.n_episodes, "curve/success": res["success"], "curve/avg": res["avg"]})
+    print(f"[{ph.name}] learning curve: {ph.n_episodes} online episodes, success {res['success']:.0%} "
+          f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
 
 
 def sync_deployed(ph, agent):
@@ -430,11 +447,18 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     agent.actor_fwd, agent.critic_fwd = distributed.wrap(agent.actor), distributed.wrap(agent.critic_obj)
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     diagnose = cfg.env == "toy" and agent.method in ("flowdpg", "bptt", "adjoint") and WORLD.rank == 0
+    curve = online and cfg.eval_every > 0 and WORLD.rank == 0        # the learning curve (--eval-every)
+    next_curve = (ph.n_episodes // cfg.eval_every + 1) * cfg.eval_every if curve else 0
+    if curve and ph.k0 == 0:
+        curve_point(ph, agent, cfg, spec, norm, logger, 0)             # the offline policy, 0 online episodes
     t0, bar = time.time(), progress_bar(n_steps, f"[{name}]", ph.k0)
     try:
         for k in range(ph.k0 + 1, n_steps + 1):
             if online:
                 collect_rollouts(ph, agent, k, cfg, spec, norm, sarm)              # D_on <- rollouts of pi_deployed
+            if curve and ph.n_episodes >= next_curve:
+                curve_point(ph, agent, cfg, spec, norm, logger, k)     # logged at step k, after k - 1 updates
+                next_curve = (ph.n_episodes // cfg.eval_every + 1) * cfg.eval_every
             batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen)  # offline: D_on is None
             for opt, lr in ((agent.opt_actor, cfg.lr_actor), (agent.opt_critic, cfg.lr_critic)):
                 opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, n_steps, online)
@@ -457,6 +481,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                     metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0, **ph.d_on_metrics})
                 report_progress(ph, bar, k, metrics, t0)
+            if curve and k == n_steps:
+                curve_point(ph, agent, cfg, spec, norm, logger, k)             # the phase's last policy
             if k % cfg.ckpt_every == 0 or k == n_steps:
                 save_phase(ph, agent, k)
         if WORLD.size > 1:
@@ -561,6 +587,8 @@ def run_one(cfg):
     if WORLD.rank:
         return results
     write_table(results, spec, run, f"{cfg.eval_episodes} episodes, seed {cfg.seed}")
+    if cfg.eval_every:                                  # the learning curve (--eval-every), from metrics.jsonl
+        write_learning_curve(run)
     if cfg.plots:
         write_run_plots(run, cfg, spec, episodes, policies, {NAMES[m]: a for m, a in agents.items()}, sarm, norm)
     off, on = "FlowDPG (offline)", "FlowDPG (+online)"                 # Table q2_disturbance is FlowDPG's

@@ -876,3 +876,20 @@ def test_a_phase_logs_plain_progress_lines_when_stdout_is_not_a_terminal(tmp_pat
     lines = [l for l in out.splitlines() if l.startswith("[bc_offline] step")]
     assert "\r" not in out and lines[-1].startswith("[bc_offline] step 40/40, ") and "s left: actor" in lines[-1]
     assert 2 <= len(lines) <= 21, lines
+
+
+@pytest.mark.slow
+def test_the_learning_curve_measures_without_changing_the_run(tmp_path):
+    """--eval-every: the policy is evaluated on the curve's own episodes at the online phase's start, each time
+    D_on has that many more episodes, and at its end; the run's results and weights are those of the run
+    without it, and curve.json holds the points."""
+    base = TINY + ["--method", "flowdpg"]
+    plain, curved = str(tmp_path / "plain"), str(tmp_path / "curved")
+    first = train.main(base + ["--run-dir", plain])
+    again = train.main(base + ["--run-dir", curved, "--eval-every", "2", "--curve-episodes", "3"])
+    assert again == first
+    a, b = (torch.load(os.path.join(r, "policy_flowdpg_online.pt"), weights_only=True)["actor"] for r in (plain, curved))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    curve = json.load(open(os.path.join(curved, "curve.json")))["flowdpg_online"]
+    assert [p[0] for p in curve] == [0, 2, 4, 4] and all(0 <= p[1] <= 1 for p in curve)
+    assert not os.path.exists(os.path.join(plain, "curve.json"))
