@@ -888,7 +888,8 @@ def test_the_learning_curve_measures_without_changing_the_run(tmp_path):
     first = train.main(base + ["--run-dir", plain])
     again = train.main(base + ["--run-dir", curved, "--eval-every", "2", "--curve-episodes", "3"])
     assert again == first
-    a, b = (torch.load(os.path.join(r, "policy_flowdpg_online.pt"), weights_only=True)["actor"] for r in (plain, curved))
+    a, b = (torch.load(os.path.join(r, "policy_flowdpg_online.pt"), weights_only=True)["actor"]
+            for r in (plain, curved))
     assert all(torch.equal(a[k], b[k]) for k in a)
     curve = json.load(open(os.path.join(curved, "curve.json")))["flowdpg_online"]
     assert [p[0] for p in curve] == [0, 2, 4, 4] and all(0 <= p[1] <= 1 for p in curve)
