@@ -258,6 +258,33 @@ def paired_table(all_results, seeds):
             markdown_table(["method", "Overall per seed", "mean ± std", f"− {names[0]} per seed", "mean ± std"], rows))
 
 
+def paired_interval(d, level=0.95, resamples=10_000):
+    """The 95 % bootstrap interval over seeds of the mean paired difference d (one value per seed), by
+    scipy.stats.bootstrap's percentile method with a fixed seed; (nan, nan) under two seeds or no spread."""
+    from scipy.stats import bootstrap
+    d = np.asarray(d, float)
+    if len(d) < 2 or np.all(d == d[0]):
+        return (float(d[0]), float(d[0])) if len(d) >= 2 else (float("nan"), float("nan"))
+    ci = bootstrap((d,), np.mean, confidence_level=level, n_resamples=resamples, method="percentile",
+                   random_state=np.random.default_rng(0)).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
+def paired_interval_table(all_results, seeds):
+    """Each method's mean paired difference in Overall from the first row, with its 95 % bootstrap interval
+    over the seeds (paired_interval): a claim "above the first row" needs the interval above 0."""
+    names = list(all_results[0])
+    pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
+    rows = []
+    for n in names[1:]:
+        d = pct[n] - pct[names[0]]
+        lo, hi = paired_interval(d)
+        rows.append([n, f"{d.mean():+.1f}", f"[{lo:+.1f}, {hi:+.1f}]"])
+    return (f"Paired difference in Overall from {names[0]} over seeds {seeds}, with its 95 % bootstrap interval "
+            f"(scipy.stats.bootstrap, percentile, 10,000 resamples)\n\n"
+            + markdown_table(["method", f"− {names[0]}, points", "95 % interval"], rows))
+
+
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None, title=""):
     """Mean +- sample std over seeds, one row per method (the README table); with each seed's
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
@@ -279,7 +306,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each"
             f"\n\n{markdown_table(head, rows)}")
     if len(all_results) > 1:
-        text += "\n\n" + paired_table(all_results, seeds)
+        text += "\n\n" + paired_table(all_results, seeds) + "\n\n" + paired_interval_table(all_results, seeds)
     dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]

@@ -207,3 +207,17 @@ def test_missing_folder_and_corrupt_policy_exit_2_in_one_line(argv, msg, tmp_pat
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and err.startswith("error: ") and msg in err, err
+
+
+def test_paired_interval_is_the_percentile_bootstrap_of_the_mean():
+    """reports.paired_interval against a bootstrap written out with numpy: resample the seeds' differences with
+    replacement, take the mean, read the 2.5 and 97.5 percentiles."""
+    from reports import paired_interval, paired_interval_table
+    d = np.array([18.0, 46.0, 20.0, 34.0, 28.0])
+    rng = np.random.default_rng(1)
+    means = d[rng.integers(0, len(d), (200_000, len(d)))].mean(1)
+    lo, hi = paired_interval(d)
+    np.testing.assert_allclose([lo, hi], np.percentile(means, [2.5, 97.5]), atol=0.6)
+    assert d.min() < lo < d.mean() < hi < d.max()
+    res = [{"BC": {"success": b / 100}, "FlowDPG": {"success": (b + x) / 100}} for b, x in zip([50] * 5, d)]
+    assert f"| FlowDPG | +29.2 | [{lo:+.1f}, {hi:+.1f}] |" in paired_interval_table(res, [0, 1, 2, 3, 4])
