@@ -130,6 +130,10 @@ class Config:
                                               "frozen backbone)")
     n_off: int = setting(10_000, "N_off, offline steps", ">= 1", section="Algorithm 1")
     n_on: int = setting(6_000, "N_on, online steps (0: no online phase)", ">= 0")
+    online_episodes: int = setting(0, "online phase: an episode budget in place of N_on; the phase ends when D_on "
+                                   "holds this many episodes and each has had its updates (0: N_on steps)", ">= 0")
+    updates_per_chunk: float = setting(0.25, "with --online-episodes: learner updates per executed chunk collected "
+                                       "(the phase's update-to-data ratio)", "> 0")
     n_sync: int = setting(2_000, "N_sync, steps between syncs of the deployed policy", ">= 1")
     rollout_every: int = setting(100, "online: learner steps between rollout batches", ">= 1")
     rollout_episodes: int = setting(8, "online: episodes per rollout batch", ">= 1")
@@ -164,6 +168,9 @@ class Config:
         if self.dit_dim % self.dit_heads:
             raise ValueError(f"--dit-dim {self.dit_dim} must be divisible by --dit-heads {self.dit_heads}")
         operator_mix(self)
+        if self.online_episodes and self.lr_schedule != "constant":
+            raise ValueError("--online-episodes needs --lr-schedule constant: the phase's length in steps is known "
+                             "only when D_on is full, so a cosine over it cannot be laid out in advance")
         if self.online_execute > self.horizon:
             raise ValueError(f"--online-execute {self.online_execute} is longer than the chunk (horizon "
                              f"{self.horizon})")
@@ -306,8 +313,8 @@ def config_from(args):
 # What --resume may change: what the finished phases did not read (where and how the run runs, what is
 # evaluated, plotted and logged, the online phase's budget).  Every other setting is the saved run's.
 RESUME_MAY_CHANGE = ("resume", "run_dir", "data_dir", "device", "threads", "plots", "eval_episodes",
-                     "disturbance_trials", "n_on", "log_every", "ckpt_every", "diag_every", "eval_every",
-                     "curve_episodes")
+                     "disturbance_trials", "n_on", "online_episodes", "log_every", "ckpt_every", "diag_every",
+                     "eval_every", "curve_episodes")
 
 
 def default_run_dir(cfg):

@@ -270,6 +270,8 @@ class Phase:
     deployed_extra: dict = None           # online, a baseline: its modules as deployed
     on_buf: dict = None           # D_on
     n_episodes: int = 0           # online episodes so far (their env seeds follow on)
+    n_kept: int = 0               # of them, the episodes in D_on (unstable ones are discarded)
+    n_chunks: int = 0             # the executed chunks of the episodes in D_on
     k0: int = 0                   # the last step done (a resumed phase)
     done: bool = False            # --resume found the phase finished
     workers: list = field(default_factory=list)
@@ -301,6 +303,7 @@ def start_phase(agent, name, cfg, n_steps, run, logger, deployed):
 def resume_phase(ph, agent):
     st = load_ckpt(ph.path, agent)
     ph.k0, ph.on_buf, ph.n_episodes, ph.done = st["step"], st.get("on_buf"), st.get("n_eps", 0), bool(st.get("done"))
+    ph.n_kept, ph.n_chunks = st.get("n_kept", ph.n_episodes), st.get("n_chunks", 0)
     ranks = st.get("rank_states", [st])                              # one per torchrun rank (distributed.py)
     if len(ranks) != WORLD.size:
         raise ValueError(f"{ph.path} was written by {len(ranks)} rank(s); resume it with the same number "
@@ -325,13 +328,17 @@ def start_workers(ph, agent, cfg, norm):
                       for i in range(cfg.rollout_workers)]
 
 
-def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm):
-    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call waits for one), or
-    every rollout_every steps in process.  Rank 0's episodes go to every rank: one D_on."""
+def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
+    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or need, waits for
+    one), or in process every rollout_every steps (need given, under an episode budget: exactly when need is
+    True).  Rank 0's episodes go to every rank: one D_on.  Under --online-episodes D_on takes no episode past
+    the budget."""
     episodes = []
+    due = (ph.on_buf is None or (k - 1) % cfg.rollout_every == 0) if need is None else need
     if ph.workers:
-        episodes = [e for i, w in enumerate(ph.workers) for e in w.poll(block=ph.on_buf is None and i == 0)]
-    elif WORLD.rank == 0 and (ph.on_buf is None or (k - 1) % cfg.rollout_every == 0):
+        episodes = [e for i, w in enumerate(ph.workers) for e in w.poll(block=(ph.on_buf is None or bool(need))
+                                                                         and i == 0)]
+    elif WORLD.rank == 0 and due:
         policy = make_policy(ph.deployed, norm, cfg, ph.pol_gen,
                              chunk_sampler(agent, ph.deployed, ph.deployed_extra, cfg), explore=True)
         seeds = [seed_stream(cfg.seed, "online_episodes", ph.n_episodes + i) for i in range(cfg.rollout_episodes)]
@@ -339,8 +346,37 @@ def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm):
     episodes = distributed.share(episodes)
     if episodes:
         ph.n_episodes += len(episodes)
-        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
-                                                  cfg.oracle_reward, cfg.device, ph.name, cfg.online_execute == 0)
+        kept = [e for e in episodes if not e["unstable"]]
+        if cfg.online_episodes:
+            kept = kept[:cfg.online_episodes - ph.n_kept]
+        ph.n_kept += len(kept)
+        ph.n_chunks += sum(len(e["plan_starts"]) for e in kept)
+        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes if len(kept) == len(episodes) else kept,
+                                                  cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm, cfg.oracle_reward,
+                                                  cfg.device, ph.name, cfg.online_execute == 0)
+
+
+def budget_steps(ph, agent, cfg, spec, norm, sarm):
+    """The online phase's steps under an episode budget (--online-episodes N): step k runs once
+    updates_per_chunk x (executed chunks in D_on) >= k, collecting (or waiting for the worker) whenever no update
+    is owed, until D_on holds N episodes and every update they are owed is done.  So the number of updates per
+    collected chunk is fixed, whatever the speeds of the learner and the worker.  ph.n_steps, 0 while unknown,
+    becomes the last step once D_on is full."""
+    k = ph.k0
+    while True:
+        owed = int(cfg.updates_per_chunk * ph.n_chunks)
+        full = ph.n_kept >= cfg.online_episodes
+        if full:
+            ph.n_steps = owed
+            if k >= owed:
+                return
+        elif k >= owed:                                   # nothing owed: more data first
+            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=True)
+            continue
+        elif ph.workers:                                  # whatever the worker has sent meanwhile
+            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=False)
+        k += 1
+        yield k
 
 
 def curve_point(ph, agent, cfg, spec, norm, logger, k):
@@ -355,8 +391,8 @@ def curve_point(ph, agent, cfg, spec, norm, logger, k):
     torch.random.set_rng_state(streams[0])
     np.random.set_state(streams[1])
     random.setstate(streams[2])
-    logger.log(ph.name, k, {"curve/episodes": ph.n_episodes, "curve/success": res["success"], "curve/avg": res["avg"]})
-    print(f"[{ph.name}] learning curve: {ph.n_episodes} online episodes, success {res['success']:.0%} "
+    logger.log(ph.name, k, {"curve/episodes": ph.n_kept, "curve/success": res["success"], "curve/avg": res["avg"]})
+    print(f"[{ph.name}] learning curve: {ph.n_kept} online episodes, success {res['success']:.0%} "
           f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
 
 
@@ -400,7 +436,7 @@ def progress_text(ph, metrics):
         "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
                                                                 ("proj", "actor/proj_err", 3))
                 if key in metrics)
-    return acs + qs + cs + (f" D_on {len(ph.on_buf['s'])}" if ph.online else "")
+    return acs + qs + cs + (f" D_on {ph.n_kept} episodes" if ph.online else "")
 
 
 def report_progress(ph, bar, k, metrics, t0):
@@ -410,18 +446,18 @@ def report_progress(ph, bar, k, metrics, t0):
     if not bar.disable:
         bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
         return
-    every = max(1, ph.n_steps // 20)
+    every = max(1, ph.n_steps // 20) if ph.n_steps else 500         # an episode budget: its length is not known
     if k // every != (k - 1) // every or k == ph.n_steps:
         done, spent = k - ph.k0, time.time() - t0
-        left = spent / max(done, 1) * (ph.n_steps - k)
-        print(f"[{ph.name}] step {k}/{ph.n_steps}, {spent:.0f} s, {left:.0f} s left: {progress_text(ph, metrics)}",
+        left = f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps else "D_on filling"
+        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: {progress_text(ph, metrics)}",
               flush=True)
 
 
 def save_phase(ph, agent, k):
     """The phase's checkpoint at step k: the agent, every random stream, D_on and the deployed policy."""
     state = {"gen": ph.gen.get_state(), "pol_gen": ph.pol_gen.get_state(), "on_buf": ph.on_buf,
-             "n_eps": ph.n_episodes, "done": k == ph.n_steps}
+             "n_eps": ph.n_episodes, "n_kept": ph.n_kept, "n_chunks": ph.n_chunks, "done": k == ph.n_steps}
     if ph.online:
         state.update(deployed=ph.deployed.state_dict(), deployed_extra=baselines.extra_state_dict(ph.deployed_extra))
     if WORLD.size > 1:                                  # every rank's draws, for --resume under torchrun
@@ -448,27 +484,32 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     diagnose = cfg.env == "toy" and agent.method in ("flowdpg", "bptt", "adjoint") and WORLD.rank == 0
     curve = online and cfg.eval_every > 0 and WORLD.rank == 0        # the learning curve (--eval-every)
-    next_curve = (ph.n_episodes // cfg.eval_every + 1) * cfg.eval_every if curve else 0
+    next_curve = (ph.n_kept // cfg.eval_every + 1) * cfg.eval_every if curve else 0
     if curve and ph.k0 == 0:
         curve_point(ph, agent, cfg, spec, norm, logger, 0)             # the offline policy, 0 online episodes
-    t0, bar = time.time(), progress_bar(n_steps, f"[{name}]", ph.k0)
+    budget = online and cfg.online_episodes > 0                      # the episode budget (--online-episodes)
+    if budget:
+        ph.n_steps = 0                                                 # known once D_on is full
+    steps = budget_steps(ph, agent, cfg, spec, norm, sarm) if budget else range(ph.k0 + 1, n_steps + 1)
+    t0, bar = time.time(), progress_bar(None if budget else n_steps, f"[{name}]", ph.k0)
     try:
-        for k in range(ph.k0 + 1, n_steps + 1):
-            if online:
+        for k in steps:
+            if online and not budget:
                 collect_rollouts(ph, agent, k, cfg, spec, norm, sarm)              # D_on <- rollouts of pi_deployed
-            if curve and ph.n_episodes >= next_curve:
+            if curve and ph.n_kept >= next_curve:
                 curve_point(ph, agent, cfg, spec, norm, logger, k)     # logged at step k, after k - 1 updates
-                next_curve = (ph.n_episodes // cfg.eval_every + 1) * cfg.eval_every
+                next_curve = (ph.n_kept // cfg.eval_every + 1) * cfg.eval_every
             batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen)  # offline: D_on is None
             for opt, lr in ((agent.opt_actor, cfg.lr_actor), (agent.opt_critic, cfg.lr_critic)):
-                opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, n_steps, online)
+                opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, ph.n_steps, online)
             agent.actor.train()
-            log_step = k % cfg.log_every == 0 or k == n_steps
+            log_step = k % cfg.log_every == 0 or k == ph.n_steps
             try:                                                # online, lambda goes on at N_off + k
                 metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0), diagnostics=log_step,
                                  actor=not (online and k <= cfg.critic_warmup_on))
             except FloatingPointError as e:
-                raise FloatingPointError(f"{e} at {name} step {k}/{n_steps}; stopping (last checkpoint kept)") from None
+                raise FloatingPointError(f"{e} at {name} step {k}/{ph.n_steps or '?'}; stopping (last checkpoint "
+                                         f"kept)") from None
             if log_step:
                 metrics = distributed.mean_metrics(metrics)     # the global batch's losses (no-op in one process)
             metrics["actor/lr"] = agent.opt_actor.param_groups[0]["lr"]
@@ -479,11 +520,14 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             if log_step:
                 if online and ph.on_buf is not None and agent.method in ("bc", "flowdpg"):
                     metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
+                if online:                                      # the data count and the update-to-data ratio
+                    metrics.update({"online/episodes": ph.n_kept, "online/chunks": ph.n_chunks,
+                                    "online/updates_per_chunk": k / max(ph.n_chunks, 1)})
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0, **ph.d_on_metrics})
                 report_progress(ph, bar, k, metrics, t0)
-            if curve and k == n_steps:
+            if curve and k == ph.n_steps:
                 curve_point(ph, agent, cfg, spec, norm, logger, k)             # the phase's last policy
-            if k % cfg.ckpt_every == 0 or k == n_steps:
+            if k % cfg.ckpt_every == 0 or k == ph.n_steps:
                 save_phase(ph, agent, k)
         if WORLD.size > 1:
             distributed.check_in_sync([agent.actor, agent.head], name)

@@ -894,3 +894,45 @@ def test_the_learning_curve_measures_without_changing_the_run(tmp_path):
     curve = json.load(open(os.path.join(curved, "curve.json")))["flowdpg_online"]
     assert [p[0] for p in curve] == [0, 2, 4, 4] and all(0 <= p[1] <= 1 for p in curve)
     assert not os.path.exists(os.path.join(plain, "curve.json"))
+
+
+def last_online_line(run):
+    return [r for r in read_metrics(run) if r["phase"] == "flowdpg_online" and "online/episodes" in r][-1]
+
+
+@pytest.mark.slow
+def test_an_episode_budget_fixes_the_updates_per_chunk_and_resumes_exactly(tmp_path):
+    """--online-episodes N: the online phase ends with N episodes in D_on and int(U x executed chunks) updates,
+    U = --updates-per-chunk; killed mid-phase and resumed, it ends as the uninterrupted run."""
+    argv = TINY + ["--method", "flowdpg", "--online-episodes", "30", "--updates-per-chunk", "1", "--ckpt-every", "20"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
+    ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
+    out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    last = last_online_line(ref)
+    assert last["online/episodes"] == 30 and last["step"] == int(last["online/chunks"]) > 30
+    assert last["online/updates_per_chunk"] == 1.0
+    ck = os.path.join(run, "ckpt_flowdpg_online.pt")
+    proc = subprocess.Popen(cmd(run), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    _kill_at(proc, lambda: 0 < torch.load(ck, weights_only=True)["step"] < last["step"] - 20, "mid-online")
+    out = subprocess.run(cmd(run, "--resume"), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and "[flowdpg_online] resumed at step" in out.stdout, out.stderr
+    assert json.load(open(os.path.join(run, "results.json"))) == json.load(open(os.path.join(ref, "results.json")))
+    got, counts = last_online_line(run), [k for k in last if k.startswith("online/")]
+    assert [got[k] for k in counts] == [last[k] for k in counts] and got["step"] == last["step"]
+
+
+@pytest.mark.slow
+def test_an_episode_budget_holds_with_the_asynchronous_worker(tmp_path):
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--async-rollouts", "--online-episodes", "6", "--updates-per-chunk",
+                       "0.5", "--run-dir", run])
+    last = last_online_line(run)
+    assert last["online/episodes"] == 6 and last["step"] == int(0.5 * last["online/chunks"])
+
+
+def test_an_episode_budget_refuses_a_cosine_schedule(capsys):
+    with pytest.raises(SystemExit) as e:
+        train.parse_args(["--online-episodes", "10", "--lr-schedule", "cosine"])
+    assert e.value.code == 2 and "--online-episodes needs --lr-schedule constant" in capsys.readouterr().err
