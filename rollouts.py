@@ -239,7 +239,7 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
             state = inbox.get()
             if state is None:
                 return
-        actor.load_state_dict(state["weights"])
+        actor.load_state_dict({k: torch.from_numpy(v) for k, v in state["weights"].items()})
         episodes = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True),
                            [seed0 + n + i for i in range(cfg.rollout_episodes)])
         n += len(episodes)
@@ -260,8 +260,11 @@ class RolloutWorker:
 
     @staticmethod
     def _state(actor):
+        """The weights as numpy arrays: pickled by value, where torch tensors would travel as shared-memory file
+        descriptors served by a thread of the learner, which prints a traceback when Ctrl-C ends the worker
+        in the middle of a transfer."""
         return {"dit": dataclasses.asdict(actor.cfg),
-                "weights": {k: v.detach().cpu() for k, v in actor.state_dict().items()}}
+                "weights": {k: v.detach().cpu().numpy().copy() for k, v in actor.state_dict().items()}}
 
     def _start(self):
         self.inbox, self.outbox = self.ctx.Queue(), self.ctx.Queue()

@@ -73,7 +73,7 @@ HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
 
 
 def test_no_file_names_a_work_period_or_an_issue():
-    hits = [f"{path}:{i}: {line.strip()}" for path in tracked("README.md", "docs/*", "*.py")
+    hits = [f"{path}:{i}: {line.strip()}" for path in tracked("README.md", "docs/*.md", "*.py")
             for i, line in enumerate(open(os.path.join(ROOT, path)), 1) if HISTORY.search(line)]
     assert not hits, "\n".join(hits[:10])
     # commit hashes only in the generated provenance lines

@@ -424,7 +424,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     cfg, _ = train.parse_args(["--env", "airpods", "--max-steps", "40"])        # every episode stops at 40 steps
     env, dist = data.env_spec(cfg)["make"](), data.env_spec(cfg)["make_disturbed"]("reopen")
     default = data.env_spec(train.parse_args(["--env", "airpods"])[0])["make"]()
-    assert (env.max_steps, dist.max_steps, default.max_steps) == (40, 40, 600)
+    assert tuple(e.unwrapped.max_steps for e in (env, dist, default)) == (40, 40, 600)
     assert json.load(open(os.path.join(run, "config.json")))["max_steps"] == 40    # evaluate.py disturbances reuses it
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
     assert os.path.exists(tmp_path / "data" / "airpods_demos_easy_n3.npz")            # the preset's task
