@@ -666,7 +666,8 @@ def run_cli(entry):
         entry()
         distributed.shutdown()
     except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        sys.stderr.write(f"error: {e}\n")         # one write: under torchrun the ranks' lines do not interleave
+        sys.stderr.flush()
         sys.exit(2)
     except FloatingPointError as e:
         sys.exit(f"error: {e}")
