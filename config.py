@@ -73,7 +73,9 @@ class Config:
     online_execute: int = setting(-1, "actions of each chunk executed in online data collection (-1: --execute's; "
                                   "0: the whole chunk, and D_on keeps only the executed chunks, one flow sample each, "
                                   "as Q-chunking does)", ">= -1")
-    explore_x0: bool = setting(True, "online data collection draws x0 ~ N(0, I); off: the deployment's own rule")
+    explore_x0: bool = setting(True, "online data collection draws x0 ~ N(0, sigma^2 I) (--explore-sigma); off: "
+                               "the deployment's own rule")
+    explore_sigma: float = setting(1.0, "with --explore-x0: sigma of the online collection's x0 (0: x0 = 0)", ">= 0")
     dit_dim: int = setting(1024, "DiT width", ">= 1")
     dit_depth: int = setting(14, "DiT blocks", ">= 1")
     dit_heads: int = setting(16, "DiT attention heads", ">= 1")
@@ -125,6 +127,10 @@ class Config:
     online_lr_scale: float = setting(1.0, "online phase: both learning rates times this", "> 0")
     online_ratio: float = setting(0.5, "online phase: share of each mini-batch drawn from D_on (the paper's 1:1)",
                                   "[0, 1]")
+    online_bc_rows: str = setting("all", "online phase: the rows of each batch that the actor's L_BC and L_cons "
+                                  "average over: all (Algorithm 1's 1:1 batch), d_off (the demonstrations'), or "
+                                  "d_off+success (and the rows of successful online episodes); L_distill and the "
+                                  "critics use every row (not in the paper)", choices=("all", "d_off", "d_off+success"))
     critic_warmup_on: int = setting(0, "online phase: the first steps update the critics only", ">= 0")
     freeze_state_embed_online: bool = setting(False, "online phase: keep the DiT's state MLP fixed (Algorithm 1's "
                                               "frozen backbone)")

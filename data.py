@@ -221,7 +221,7 @@ def chunk_episodes(episodes, H, time_in_obs=True, plans_only=False):
     V(o_{t+H}) and only the failure reward r_fail marks it.  plans_only: only the steps at which a rollout
     sampled a chunk (its "plan_starts"), so that each stored chunk is one executed flow sample."""
     out = {k: [] for k in ("obs", "actions", "next_obs", "done", "success", "failed", "z", "z_next", "phi",
-                           "phi_next")}
+                           "phi_next", "ep_success")}
     for e in episodes:
         L = len(e["actions"])
         for t in (e["plan_starts"] if plans_only else range(L)):
@@ -237,6 +237,7 @@ def chunk_episodes(episodes, H, time_in_obs=True, plans_only=False):
             out["z_next"].append(e["stage"][tn])
             out["phi"].append(e["progress"][t])
             out["phi_next"].append(e["progress"][tn])
+            out["ep_success"].append(bool(e["success"]))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -257,7 +258,7 @@ def to_tensors(chunks, labels, norm, device):
     f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
     return {"s": f(norm.obs(chunks["obs"])), "a": f(norm.act(chunks["actions"])), "r": f(labels["r"]),
             "s_next": f(norm.obs(chunks["next_obs"])), "done": f(chunks["done"]), "phi": f(labels["phi"]),
-            "phi_next": f(labels["phi_next"])}
+            "phi_next": f(labels["phi_next"]), "ep_success": f(chunks["ep_success"])}
 
 
 def cat_buffers(buf, more):

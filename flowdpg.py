@@ -108,17 +108,22 @@ def flow_terms(v, s, x1, x0=None, t=None, generator=None):
     return {"x0": x0, "t": t, "x_t": x_t, "u_t": u_t, "v_t": v(x_t, t, s)}
 
 
-def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, generator=None, diagnostics=True):
+def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, generator=None, diagnostics=True,
+                 bc_mask=None):
     """Actor loss L_FlowDPG + mu_cons L_cons (Eqs. flowdpgloss, cons) -> (loss, metrics).
 
     lam = 0 or q_fn = None is plain flow-matching BC (+ the consistency term); the critic is then not queried.
     diagnostics=False skips the Q-discrepancy |Q(s, a_hat) - Q(s, x1)| (two extra critic passes).
+    bc_mask (B,) bools, an option of the online phase (not in the paper; --online-bc-rows): L_BC and L_cons are
+    averaged over those rows only, L_distill over all of them.  None: every row, as Algorithm 1.
     """
     f = flow_terms(v, s, x1, x0, t, generator)
     x0, t, x_t, u_t, v_t = f["x0"], f["t"], f["x_t"], f["u_t"], f["v_t"]
     a_hat = project_clean_action(x_t, t, v_t)                                  # Eq. (project)
-    bc = sq_norm(v_t - u_t).mean()                                              # L_BC
-    cons = sq_norm(x_t + (1 - bcast(t)) * v_t - x1).mean()                       # Eq. (cons), with graph
+    rows = (lambda x: x.mean()) if bc_mask is None else \
+        (lambda x: (x * bc_mask).sum() / bc_mask.sum().clamp_min(1))             # the rows L_BC imitates
+    bc = rows(sq_norm(v_t - u_t))                                               # L_BC
+    cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t - x1))                        # Eq. (cons), with graph
     loss = (1 - lam) * bc + (cfg.mu_cons * cons if cfg.use_cons else 0.0)
     m = {"actor/bc": bc.item(), "actor/cons": cons.item(), "actor/lambda": float(lam),
          "actor/proj_err": sq_norm(a_hat - x1).sqrt().mean().item()}

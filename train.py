@@ -193,10 +193,12 @@ def actor_step(agent: Agent, batch, cfg, k, diagnostics=True):
         return metrics
     v = agent.actor_fwd or agent.actor      # DDP(actor) under torchrun: backward averages over the ranks
     if agent.method in ("bc", "flowdpg"):
-        loss, metrics = flowdpg_loss(v, q_fn, batch["s"], batch["a"], lam, fcfg, diagnostics=diagnostics)
+        loss, metrics = flowdpg_loss(v, q_fn, batch["s"], batch["a"], lam, fcfg, diagnostics=diagnostics,
+                                     bc_mask=batch.get("bc_mask"))
         loss.backward()
     else:                                   # vanilla DPG through the ODE (App. A), blended with L_BC
-        loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, fcfg)   # (1 - lam) L_BC + mu L_cons
+        loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, fcfg,   # (1 - lam) L_BC + mu L_cons
+                                     bc_mask=batch.get("bc_mask"))
         x0 = torch.randn_like(batch["a"])
         if agent.method == "bptt":
             dpg, _, q = dpg_bptt_loss(v, q_fn, batch["s"], x0, cfg.ode_steps)
@@ -249,13 +251,19 @@ def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True):
 
 
 # ============================================================================ one training phase
-def mixed_batch(off_buf, on_buf, n, ratio, gen):
+def mixed_batch(off_buf, on_buf, n, ratio, gen, bc_rows="all"):
     """Algorithm 1's mini-batch: from D_off alone offline (on_buf None); online, int(n (1 - ratio)) rows from
-    D_off, then the rest from D_on (ratio 0.5: the paper's ~1:1; --online-ratio)."""
+    D_off, then the rest from D_on (ratio 0.5: the paper's ~1:1; --online-ratio).  bc_rows other than "all"
+    (--online-bc-rows) adds "bc_mask", the rows the actor's L_BC and L_cons average over: D_off's, and with
+    "d_off+success" also D_on's rows of successful episodes."""
     if on_buf is None:
         return sample(off_buf, n, gen)
     n_off = int(n * (1 - ratio))
-    return cat_buffers(sample(off_buf, n_off, gen), sample(on_buf, n - n_off, gen))
+    batch = cat_buffers(sample(off_buf, n_off, gen), sample(on_buf, n - n_off, gen))
+    if bc_rows != "all":
+        mask = torch.arange(n, device=batch["s"].device) < n_off
+        batch["bc_mask"] = mask | (batch["ep_success"] > 0.5) if bc_rows == "d_off+success" else mask
+    return batch
 
 
 @dataclass
@@ -304,6 +312,8 @@ def resume_phase(ph, agent):
     st = load_ckpt(ph.path, agent)
     ph.k0, ph.on_buf, ph.n_episodes, ph.done = st["step"], st.get("on_buf"), st.get("n_eps", 0), bool(st.get("done"))
     ph.n_kept, ph.n_chunks = st.get("n_kept", ph.n_episodes), st.get("n_chunks", 0)
+    if ph.on_buf is not None and "ep_success" not in ph.on_buf:      # a checkpoint older than the field
+        ph.on_buf["ep_success"] = torch.zeros_like(ph.on_buf["r"])
     ranks = st.get("rank_states", [st])                              # one per torchrun rank (distributed.py)
     if len(ranks) != WORLD.size:
         raise ValueError(f"{ph.path} was written by {len(ranks)} rank(s); resume it with the same number "
@@ -499,7 +509,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             if curve and ph.n_kept >= next_curve:
                 curve_point(ph, agent, cfg, spec, norm, logger, k)     # logged at step k, after k - 1 updates
                 next_curve = (ph.n_kept // cfg.eval_every + 1) * cfg.eval_every
-            batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen)  # offline: D_on is None
+            batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen,  # offline: D_on is None
+                                cfg.online_bc_rows)
             for opt, lr in ((agent.opt_actor, cfg.lr_actor), (agent.opt_critic, cfg.lr_critic)):
                 opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, ph.n_steps, online)
             agent.actor.train()

@@ -6,8 +6,8 @@ quantity of Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss) and (co
 numpy in float64, without the library's helpers, and the loss, its terms and its gradient in P must match.
 
 test_each_planted_change_is_caught edits flowdpg.py's source one change at a time (a term dropped, an anchor
-moved, a norm or a stop-gradient changed), loads the edited module and checks that the hand computation
-refuses it.
+moved, a norm or a stop-gradient changed, the online BC rows' mask ignored), loads the edited module and checks
+that the hand computation refuses it.
 """
 import importlib.util
 import pathlib
@@ -42,37 +42,41 @@ def draws(seed=0):
             "t": np.array([0.05, 0.3, 0.5, 0.8, 0.95])}
 
 
-def by_hand(d, lam, cfg):
-    """Every term of the actor loss in numpy, and dL/dP (u*_t and a_hat carry no gradient in the targets)."""
+def by_hand(d, lam, cfg, mask=None):
+    """Every term of the actor loss in numpy, and dL/dP (u*_t and a_hat carry no gradient in the targets).
+    mask (B,) bools: L_BC and L_cons over those rows only (--online-bc-rows), L_distill over all."""
     x0, x1, P, c, t = d["x0"], d["x1"], d["P"], d["c"], d["t"][:, None, None]
+    m = np.ones(B) if mask is None else np.asarray(mask, float)
     norm = lambda x: np.sqrt((x ** 2).sum(axis=(1, 2)))[:, None, None]
     x_t, u_t = (1 - t) * x0 + t * x1, x1 - x0
     a_hat = x_t + (1 - t) * P                                               # Eq. (project)
     g = -2.0 * (a_hat - c)                                                  # Eq. (qgrad) of Q = -||a - c||^2
     delta = cfg.alpha * norm(u_t) / (norm(g) + cfg.eps) * g if cfg.adaptive else cfg.alpha * g   # Eq. (adaptive)
     u_star = (a_hat + delta) - x0                                           # Eq. (target)
-    sq = lambda x: (x ** 2).sum(axis=(1, 2)).mean()
-    terms = {"distill": sq(P - u_star), "bc": sq(P - u_t), "cons": sq(a_hat - x1)}   # Eq. (cons): a_hat - x1
+    sq = lambda x, w=np.ones(B): ((x ** 2).sum(axis=(1, 2)) * w).sum() / w.sum()
+    terms = {"distill": sq(P - u_star), "bc": sq(P - u_t, m), "cons": sq(a_hat - x1, m)}   # Eq. (cons): a_hat - x1
     mu = cfg.mu_cons if cfg.use_cons else 0.0
     loss = lam * terms["distill"] + (1 - lam) * terms["bc"] + mu * terms["cons"]     # Eq. (flowdpgloss) + cons
-    grad = (2 * lam * (P - u_star) + 2 * (1 - lam) * (P - u_t) + mu * 2 * (a_hat - x1) * (1 - t)) / B
+    w = (m / m.sum())[:, None, None]
+    grad = 2 * lam * (P - u_star) / B + w * (2 * (1 - lam) * (P - u_t) + mu * 2 * (a_hat - x1) * (1 - t))
     return loss, terms, grad
 
 
-def library(module, d, lam, cfg):
+def library(module, d, lam, cfg, mask=None):
     f = lambda k: torch.tensor(d[k], dtype=torch.float64)
     v, c = TableField(f("P")), f("c")
     q_fn = lambda s, a: -(a - c).pow(2).flatten(1).sum(-1)
-    loss, metrics = module.flowdpg_loss(v, q_fn, f("s"), f("x1"), lam, cfg, x0=f("x0"), t=f("t"))
+    kw = {} if mask is None else {"bc_mask": torch.tensor(mask)}
+    loss, metrics = module.flowdpg_loss(v, q_fn, f("s"), f("x1"), lam, cfg, x0=f("x0"), t=f("t"), **kw)
     (grad,) = torch.autograd.grad(loss, [v.P])
     return loss.item(), metrics, grad.numpy()
 
 
-def check(module, lam, cfg, seed=0):
+def check(module, lam, cfg, seed=0, mask=None):
     """Raises AssertionError where the library's loss, terms or gradient differ from the hand computation."""
     d = draws(seed)
-    loss, terms, grad = by_hand(d, lam, cfg)
-    got_loss, metrics, got_grad = library(module, d, lam, cfg)
+    loss, terms, grad = by_hand(d, lam, cfg, mask)
+    got_loss, metrics, got_grad = library(module, d, lam, cfg, mask)
     np.testing.assert_allclose(got_loss, loss, rtol=1e-10)
     np.testing.assert_allclose(metrics["actor/bc"], terms["bc"], rtol=1e-10)
     np.testing.assert_allclose(metrics["actor/cons"], terms["cons"], rtol=1e-10)
@@ -89,6 +93,16 @@ CONFIGS = {"paper": FlowDPGConfig(), "alpha 0.3, mu 0.7": FlowDPGConfig(alpha=0.
 @pytest.mark.parametrize("lam", [0.0, 0.2, 0.5, 1.0])
 def test_flowdpg_loss_equals_the_hand_computation(name, lam):
     check(flowdpg, lam, CONFIGS[name])
+
+
+MASK = [True, True, False, True, False]          # --online-bc-rows: L_BC and L_cons on rows 0, 1, 3 only
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.5])
+def test_flowdpg_loss_with_bc_rows_equals_the_hand_computation(lam):
+    check(flowdpg, lam, FlowDPGConfig(), mask=MASK)
+    masked, every_row = (by_hand(draws(), lam, FlowDPGConfig(), m)[0] for m in (MASK, None))
+    assert abs(masked - every_row) > 1e-3                # the mask changes the loss
 
 
 def test_the_hand_computation_is_not_trivial():
@@ -110,10 +124,11 @@ MUTATIONS = [
     ("u* from x_t, not x0", "u_star = (a_hat + delta) - x0", "u_star = (a_hat + delta) - x_t"),
     ("shift dropped from a*", "u_star = (a_hat + delta) - x0", "u_star = a_hat - x0"),
     ("projection with t", "return (x_t + (1 - bcast(t)) * v_t).detach()", "return (x_t + bcast(t) * v_t).detach()"),
-    ("cons against x_t", "cons = sq_norm(x_t + (1 - bcast(t)) * v_t - x1).mean()",
-     "cons = sq_norm(x_t + (1 - bcast(t)) * v_t - x_t).mean()"),
-    ("cons without its graph", "cons = sq_norm(x_t + (1 - bcast(t)) * v_t - x1).mean()",
-     "cons = sq_norm(x_t + (1 - bcast(t)) * v_t.detach() - x1).mean()"),
+    ("cons against x_t", "cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t - x1))",
+     "cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t - x_t))"),
+    ("cons without its graph", "cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t - x1))",
+     "cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t.detach() - x1))"),
+    ("the BC rows' mask ignored", "(x * bc_mask).sum() / bc_mask.sum().clamp_min(1)", "x.mean()"),
     ("shift without ||u_t||", "scale = alpha * sq_norm(u_t).sqrt() / (sq_norm(g).sqrt() + eps)",
      "scale = alpha / (sq_norm(g).sqrt() + eps)"),
     ("shift normalised over the batch", "scale = alpha * sq_norm(u_t).sqrt() / (sq_norm(g).sqrt() + eps)",
@@ -139,8 +154,9 @@ def test_each_planted_change_is_caught(what, old, new):
     caught = []
     for name, cfg in CONFIGS.items():
         for lam in (0.0, 0.2, 1.0):              # 0.5 would hide lam <-> 1 - lam
-            try:
-                check(module, lam, module.FlowDPGConfig(**vars(cfg)))
-            except AssertionError:
-                caught.append((name, lam))
+            for mask in (None, MASK):
+                try:
+                    check(module, lam, module.FlowDPGConfig(**vars(cfg)), mask=mask)
+                except AssertionError:
+                    caught.append((name, lam, mask))
     assert caught, f"{what}: no configuration of the hand computation tells it from the paper's loss"

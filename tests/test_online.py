@@ -199,3 +199,33 @@ def test_a_rollout_worker_that_keeps_dying_is_a_clear_error_not_a_hang(capsys):
     finally:
         w.stop()
     assert not w.proc.is_alive()
+
+
+def test_online_bc_rows_mask_the_demonstrations_and_the_successful_episodes():
+    """--online-bc-rows: the batch's first int(n (1 - ratio)) rows are D_off's; "d_off" masks them, and
+    "d_off+success" adds D_on's rows of successful episodes.  "all" adds no mask (Algorithm 1)."""
+    def buf(n, success):
+        return {"s": torch.zeros(n, 3), "a": torch.zeros(n, 2, 1), "r": torch.zeros(n),
+                "ep_success": torch.tensor([float(success)] * n)}
+    off = buf(50, False)
+    on = {k: torch.cat([a, b]) for (k, a), b in zip(buf(50, True).items(), buf(50, False).values())}
+    g = torch.Generator().manual_seed(0)
+    assert "bc_mask" not in train.mixed_batch(off, on, 16, 0.5, g)
+    b = train.mixed_batch(off, on, 16, 0.5, g, "d_off")
+    assert b["bc_mask"].tolist() == [True] * 8 + [False] * 8
+    b = train.mixed_batch(off, on, 16, 0.5, g, "d_off+success")
+    assert b["bc_mask"].tolist() == [True] * 8 + (b["ep_success"][8:] > 0.5).tolist()
+    assert 0 < int(b["ep_success"][8:].sum()) < 8                     # both kinds of D_on row were drawn
+
+
+def test_explore_sigma_scales_the_online_collection_s_noise_only():
+    cfg = train.Config(env="toy", horizon=3, device="cpu", x0_zero=True, explore_sigma=0.3)
+    norm = data.Normalizer(torch.zeros(2).numpy(), torch.ones(2).numpy(), -torch.ones(1).numpy(),
+                           torch.ones(1).numpy())
+    actor = type("A", (), {"cfg": type("C", (), {"action_dim": 1})})()
+    x0_of = lambda explore, sigma: rollouts.make_policy(
+        actor, norm, dataclasses.replace(cfg, explore_sigma=sigma), torch.Generator().manual_seed(1),
+        sampler=lambda s, x0: x0, explore=explore)(torch.zeros(4, 2).numpy())
+    drawn, scaled = x0_of(True, 1.0), x0_of(True, 0.3)
+    assert abs(drawn).max() > 0.1 and (abs(scaled - 0.3 * drawn) < 1e-6).all()
+    assert (x0_of(False, 0.3) == 0).all() and (x0_of(True, 0.0) == 0).all()   # deployment: x0 = 0
