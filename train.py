@@ -603,7 +603,7 @@ def run_one(cfg):
     # 3.-4. methods: BC first where it is asked for or is a frozen baseline's base, then each method offline
     # and (n_on > 0) online
     plan = [("bc", False)] * ("bc" in methods or bool(baselines.FROZEN_BASE & set(methods))) + \
-        [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + (cfg.n_on > 0)]]
+        [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + (cfg.n_on > 0 or cfg.online_episodes > 0)]]
     results, episodes, policies, agents, actors = {}, {}, {}, {}, {}
     for method, online in plan:
         phase = f"{method}_{'online' if online else 'offline'}"

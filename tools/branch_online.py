@@ -57,7 +57,7 @@ def branch(src, dst, sets):
     cfg = Config(**{k: v for k, v in saved.items() if k in fields})        # older runs: the newer fields' defaults
     cfg = dataclasses.replace(cfg, **{k: parse_value(fields[k], v) for k, v in sets.items()}, run_dir=dst,
                               resume=True, plots=False).validate()
-    if cfg.n_on == 0:
+    if cfg.n_on == 0 and cfg.online_episodes == 0:
         raise ValueError("the branch has no online phase (n_on 0)")
     os.makedirs(dst, exist_ok=True)
     for p in offline:
