@@ -601,9 +601,10 @@ def run_one(cfg):
     off_buf = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm, cfg.device)
 
     # 3.-4. methods: BC first where it is asked for or is a frozen baseline's base, then each method offline
-    # and (n_on > 0) online
+    # and (n_on > 0 or an episode budget) online
+    has_online = cfg.n_on > 0 or cfg.online_episodes > 0
     plan = [("bc", False)] * ("bc" in methods or bool(baselines.FROZEN_BASE & set(methods))) + \
-        [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + (cfg.n_on > 0 or cfg.online_episodes > 0)]]
+        [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + has_online]]
     results, episodes, policies, agents, actors = {}, {}, {}, {}, {}
     for method, online in plan:
         phase = f"{method}_{'online' if online else 'offline'}"
