@@ -544,3 +544,11 @@ def load_extra_state(extra, state):
             v.update(copy.deepcopy(state[k]))
         else:
             extra[k] = copy.deepcopy(state[k])
+
+
+def chunk_sampler(method, pol, extra, cfg, bcfg):
+    """A baseline's deployed policy as a pure function (s, x0) -> chunk (the ODE solve and its own modules);
+    None for the flow methods, whose policy is the ODE solve of pol alone (rollouts.make_policy)."""
+    if method not in METHODS:
+        return None
+    return lambda s, x0: sample_chunk(method, pol, extra, s, x0, cfg.ode_steps, bcfg)

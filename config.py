@@ -37,6 +37,23 @@ def setting(default, meaning, rule=None, choices=None, flag=None, section=None):
                                             "section": section})
 
 
+# The run's random streams: seed of stream = a * seed + b.  Each is apart from the others (and from
+# evaluation's episodes, rollouts.evaluate), and every method draws the same ones, so methods compare paired:
+# FlowDPG with lambda_max = 0 is BC, step for step.
+SEED_STREAMS = {
+    "batches_offline": (7919, 10),       # the offline phase's mini-batches (+ 1,000,003 per torchrun rank)
+    "batches_online": (7919, 9),         # the online phase's mini-batches (+ 1,000,003 per torchrun rank)
+    "rollout_x0": (31, 1),               # x0 of the online phase's in-process rollouts
+    "online_episodes": (10_000, 5_000_000),  # env seeds of the online episodes (+ 50,000,000 per rollout worker)
+    "diagnostic": (131, 0),              # the toy's cosine check, online L_BC on D_on (+ the step): own x0, t
+}
+
+
+def seed_stream(seed, name, offset=0):
+    a, b = SEED_STREAMS[name]
+    return a * seed + b + offset
+
+
 # ============================================================================ config
 @dataclass
 class Config:

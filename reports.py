@@ -24,6 +24,32 @@ def progress_bar(total, desc, initial=0, unit="step"):
                 disable=not sys.stdout.isatty())
 
 
+def progress_text(ph, metrics):
+    """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the cosine."""
+    cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
+    qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
+    acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") + \
+        "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
+                                                                ("proj", "actor/proj_err", 3))
+                if key in metrics)
+    return acs + qs + cs + (f" D_on {ph.n_kept} episodes" if ph.online else "")
+
+
+def report_progress(ph, bar, k, metrics, t0):
+    """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain line about
+    every twentieth of the phase, with the elapsed time and the time left."""
+    bar.update(k - bar.n)
+    if not bar.disable:
+        bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
+        return
+    every = max(1, ph.n_steps // 20) if ph.n_steps else 500         # an episode budget: its length is not known
+    if k // every != (k - 1) // every or k == ph.n_steps:
+        done, spent = k - ph.k0, time.time() - t0
+        left = f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps else "D_on filling"
+        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: {progress_text(ph, metrics)}",
+              flush=True)
+
+
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend (imported on first use: training needs no matplotlib)."""
     import matplotlib

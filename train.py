@@ -1,42 +1,16 @@
 """FlowDPG offline-to-online training, Algorithm 1 (alg:main), top to bottom.
 
     python train.py --env toy                      # BC, FlowDPG (offline), FlowDPG (+online); prints the table
-    python train.py --env toy --seeds 0 1 2        # the same for 3 seeds, mean +- std
-    python train.py --env toy --method bptt        # one method (bc, flowdpg, bptt, adjoint, a baseline) or a comma list
-    python train.py --env toy --resume             # continue an interrupted run in its run folder
-    python train.py --env airpods                  # the same pipeline on the MuJoCo task (+ Table q2_disturbance)
-    torchrun --standalone --nproc_per_node 2 train.py --env toy   # data-parallel learner (distributed.py)
+    python train.py --env airpods                  # the same on the MuJoCo task (+ Table q2_disturbance)
+    python train.py --help                         # every setting; --print-config shows what a command runs
 
-evaluate.py evaluates saved policies and summarizes finished runs.
-
-Pipeline (Sec. 3.3):
-  1. demonstrations D_off from the env's scripted demonstrator, chunked into (o_t, a_{t:t+H}, o_{t+H});
-  2. SARM pretrained on an annotated subset (labels from the env's privileged stage detector), frozen, and
-     used to label every chunk's reward with Eq. (chunkreward), offline data and online rollouts alike;
-  3. offline phase: actor v_theta, twin critics and V trained together for N_off steps (``update``);
-  4. online phase: rollouts of the deployed policy are appended to D_on, mini-batches are drawn 1:1 from
-     D_off and D_on (--online-ratio), and the deployed policy is synced every N_sync steps.  The rollouts come
-     from the learner's process between updates (default: reproducible under a seed) or, with
-     --async-rollouts, from a RolloutWorker process that runs alongside the learner;
-  5. evaluation on fresh seeds: per-stage success (stage reached, retries allowed), Overall, Avg, return
-     (Table main_airpods' layout); on airpods also the recovery rate of the offline and +online policies
-     under each disturbance family (Table q2_disturbance) and a GIF of one rollout.
-Policies are sampled by the Euler ODE solve and the first `execute` actions of each chunk are run before
-re-planning (receding horizon; execute 0 runs the whole chunk, as the toy does).
-
-Methods: bc = lambda 0, no critic in the actor loss; flowdpg = Eqs. (project)-(cons); bptt / adjoint =
-vanilla DPG through the ODE (App. A), blended like FlowDPG: (1 - lam) L_BC + mu L_cons + lam L_DPG / mean|Q|
-(the TD3+BC normalisation, since raw -Q has no natural scale next to L_BC); rabc, awr, recap, dsrl, pld,
-rlt, qam = the baselines of Table main_airpods (baselines.py; tables.py prints the tables).
-
-A run folder holds config.json, metrics.jsonl, checkpoints (ckpt_<phase>.pt, resumable), the policies
-(policy_<phase>.pt), results.{md,csv,json} and plots (curves.png, stage_coverage.png, rollout_values.png; for
-the toy also toy_rollouts.png; for airpods also policy_rollout.gif and disturbance.{md,csv,json}).
-
-This file is the algorithm; beside it: config.py (Config, presets, the command line), data.py (env specs,
-normaliser, chunks, rewards, buffers), rollouts.py (the deployed policy, rollouts, evaluation, the rollout
-worker), reports.py (plots and tables), checkpoints.py, distributed.py (under torchrun: what each rank does; a
-plain `python train.py` is world size 1).
+The pipeline (Sec. 3.3), in run_one: demonstrations D_off; SARM on an annotated subset, frozen, labelling
+every chunk with Eq. (chunkreward); for each method an offline phase of N_off updates (update: the actor,
+Eqs. (project)-(cons), then the critics, Eqs. (vloss), (qloss)) and an online phase on ~1:1 batches of D_off
+and the deployed policy's rollouts D_on (online.py); the evaluation (rollouts.py) and the tables (reports.py).
+Methods: bc (lambda 0), flowdpg, bptt / adjoint (vanilla DPG through the ODE, App. A, blended like FlowDPG
+with -Q / mean|Q|), and the baselines of Table main_airpods (baselines.py).  README.md lists the run folder's
+files; docs/conventions.md the shapes, the flow-time convention and where each equation lives.
 """
 import copy
 import dataclasses
@@ -45,7 +19,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -54,13 +28,9 @@ import baselines
 import distributed
 from checkpoints import (
     Logger,
-    load_ckpt,
     open_run_dir,
-    rng_state,
-    save_ckpt,
     save_policy,
     saved_evaluation,
-    set_rng_state,
 )
 from config import (
     NAMES,
@@ -75,11 +45,11 @@ from config import (
     print_config,
     resumed_config,
     sarm_rcfg,
+    seed_stream,
     sub_config,
 )
 from data import (
     Normalizer,
-    add_episodes,
     cat_buffers,
     chunk_episodes,
     env_spec,
@@ -94,32 +64,16 @@ from flowdpg import (
     add_grads,
     dpg_adjoint_grad,
     dpg_bptt_loss,
-    flow_terms,
     flowdpg_loss,
     lambda_schedule,
-    sq_norm,
     update_direction_cosine,
 )
 from iql import CriticObjective, ValueHead, update_targets
-from reports import progress_bar, summarize_seeds, write_learning_curve, write_run_plots, write_table
-from rollouts import RolloutWorker, disturbance_table, evaluate, make_policy, rollout
+from online import budget_steps, collect_rollouts, curve_point, d_on_bc, start_workers, sync_deployed
+from phase import save_phase, start_phase
+from reports import progress_bar, report_progress, summarize_seeds, write_learning_curve, write_run_plots, write_table
+from rollouts import disturbance_table, evaluate, make_policy
 from sarm import SARMConfig, train_sarm
-
-# The run's random streams: seed of stream = a * seed + b.  Each is apart from the others (and from
-# evaluation's episodes, rollouts.evaluate), and every method draws the same ones, so methods compare paired:
-# FlowDPG with lambda_max = 0 is BC, step for step.
-SEED_STREAMS = {
-    "batches_offline": (7919, 10),       # the offline phase's mini-batches (+ 1,000,003 per torchrun rank)
-    "batches_online": (7919, 9),         # the online phase's mini-batches (+ 1,000,003 per torchrun rank)
-    "rollout_x0": (31, 1),               # x0 of the online phase's in-process rollouts
-    "online_episodes": (10_000, 5_000_000),  # env seeds of the online episodes (+ 50,000,000 per rollout worker)
-    "diagnostic": (131, 0),              # the toy's cosine check, online L_BC on D_on (+ the step): own x0, t
-}
-
-
-def seed_stream(seed, name, offset=0):
-    a, b = SEED_STREAMS[name]
-    return a * seed + b + offset
 
 
 # ============================================================================ models and the update
@@ -162,14 +116,6 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
         if method in baselines.METHODS else {}
     return Agent(actor, head, opt_actor, opt_critic, method, ema, extra, bcfg,
                  CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon, cfg.critic_action_noise))
-
-
-def chunk_sampler(agent, pol, extra, cfg):
-    """A baseline's deployed policy as a pure function (s, x0) -> chunk (the ODE solve and its own modules);
-    None for the flow methods, whose policy is the ODE solve of pol alone (rollouts.make_policy)."""
-    if agent.method not in baselines.METHODS:
-        return None
-    return lambda s, x0: baselines.sample_chunk(agent.method, pol, extra, s, x0, cfg.ode_steps, agent.bcfg)
 
 
 def lr_factor(cfg, k, n_steps, online):
@@ -266,154 +212,6 @@ def mixed_batch(off_buf, on_buf, n, ratio, gen, bc_rows="all"):
     return batch
 
 
-@dataclass
-class Phase:
-    """What a phase carries from step to step, and what its checkpoint saves besides the agent."""
-    name: str
-    n_steps: int
-    path: str                     # its checkpoint, ckpt_<name>.pt
-    gen: torch.Generator          # the mini-batches
-    pol_gen: torch.Generator      # x0 of the in-process rollouts
-    deployed: VelocityField = None        # online: the policy the rollouts run, synced every N_sync
-    deployed_extra: dict = None           # online, a baseline: its modules as deployed
-    on_buf: dict = None           # D_on
-    n_episodes: int = 0           # online episodes so far (their env seeds follow on)
-    n_kept: int = 0               # of them, the episodes in D_on (unstable ones are discarded)
-    n_chunks: int = 0             # the executed chunks of the episodes in D_on
-    k0: int = 0                   # the last step done (a resumed phase)
-    done: bool = False            # --resume found the phase finished
-    workers: list = field(default_factory=list)
-    d_on_metrics: dict = field(default_factory=dict)
-    cos_history: list = field(default_factory=list)
-
-    @property
-    def online(self):
-        return self.deployed is not None
-
-
-def start_phase(agent, name, cfg, n_steps, run, logger, deployed):
-    """A phase's state: fresh, or (--resume) as its checkpoint left it."""
-    online = deployed is not None
-    ph = Phase(name, n_steps, os.path.join(run, f"ckpt_{name}.pt"),
-               torch.Generator().manual_seed(seed_stream(cfg.seed, "batches_online" if online else "batches_offline",
-                                                         1_000_003 * WORLD.rank)),
-               torch.Generator().manual_seed(seed_stream(cfg.seed, "rollout_x0")),
-               deployed, copy.deepcopy(agent.extra) if online else None)
-    if cfg.resume and os.path.exists(ph.path):
-        resume_phase(ph, agent)
-        if ph.done:
-            return ph
-    if cfg.resume:              # lines logged after the checkpoint (all of them where there was none) go again
-        logger.truncate(name, ph.k0 if ph.k0 else -1)
-    return ph
-
-
-def resume_phase(ph, agent):
-    st = load_ckpt(ph.path, agent)
-    ph.k0, ph.on_buf, ph.n_episodes, ph.done = st["step"], st.get("on_buf"), st.get("n_eps", 0), bool(st.get("done"))
-    ph.n_kept, ph.n_chunks = st.get("n_kept", ph.n_episodes), st.get("n_chunks", 0)
-    if ph.on_buf is not None and "ep_success" not in ph.on_buf:      # a checkpoint older than the field
-        ph.on_buf["ep_success"] = torch.zeros_like(ph.on_buf["r"])
-    ranks = st.get("rank_states", [st])                              # one per torchrun rank (distributed.py)
-    if len(ranks) != WORLD.size:
-        raise ValueError(f"{ph.path} was written by {len(ranks)} rank(s); resume it with the same number "
-                         f"(torchrun --nproc_per_node {len(ranks)}), not {WORLD.size}")
-    ph.gen.set_state(ranks[WORLD.rank]["gen"])
-    ph.pol_gen.set_state(ranks[WORLD.rank]["pol_gen"])
-    set_rng_state(ranks[WORLD.rank]["rng"])
-    if ph.online:
-        ph.deployed.load_state_dict(st["deployed"])
-        baselines.load_extra_state(ph.deployed_extra, st["deployed_extra"])
-    print(f"[{ph.name}] resumed at step {ph.k0}/{ph.n_steps}")
-
-
-def start_workers(ph, agent, cfg, norm):
-    """Online, with --async-rollouts: the rollout workers (rank 0 holds them), each its own seed stream."""
-    use_worker = cfg.async_rollouts and not agent.extra and agent.method != "recap"
-    if cfg.async_rollouts and not use_worker:
-        print(f"[{ph.name}] in-process rollouts: the rollout worker runs the flow methods' policies only")
-    if use_worker and WORLD.rank == 0:
-        ph.workers = [RolloutWorker(cfg, norm, ph.deployed, seed_stream(cfg.seed, "online_episodes",
-                                                                        ph.n_episodes + 50_000_000 * i))
-                      for i in range(cfg.rollout_workers)]
-
-
-def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
-    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or need, waits for
-    one), or in process every rollout_every steps (need given, under an episode budget: exactly when need is
-    True).  Rank 0's episodes go to every rank: one D_on.  Under --online-episodes D_on takes no episode past
-    the budget."""
-    episodes = []
-    due = (ph.on_buf is None or (k - 1) % cfg.rollout_every == 0) if need is None else need
-    if ph.workers:
-        episodes = [e for i, w in enumerate(ph.workers) for e in w.poll(block=(ph.on_buf is None or bool(need))
-                                                                         and i == 0)]
-    elif WORLD.rank == 0 and due:
-        policy = make_policy(ph.deployed, norm, cfg, ph.pol_gen,
-                             chunk_sampler(agent, ph.deployed, ph.deployed_extra, cfg), explore=True)
-        seeds = [seed_stream(cfg.seed, "online_episodes", ph.n_episodes + i) for i in range(cfg.rollout_episodes)]
-        episodes = rollout(spec, policy, seeds)
-    episodes = distributed.share(episodes)
-    if episodes:
-        ph.n_episodes += len(episodes)
-        kept = [e for e in episodes if not e["unstable"]]
-        if cfg.online_episodes:
-            kept = kept[:cfg.online_episodes - ph.n_kept]
-        ph.n_kept += len(kept)
-        ph.n_chunks += sum(len(e["plan_starts"]) for e in kept)
-        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes if len(kept) == len(episodes) else kept,
-                                                  cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm, cfg.oracle_reward,
-                                                  cfg.device, ph.name, cfg.online_execute == 0)
-
-
-def budget_steps(ph, agent, cfg, spec, norm, sarm):
-    """The online phase's steps under an episode budget (--online-episodes N): step k runs once
-    updates_per_chunk x (executed chunks in D_on) >= k, collecting (or waiting for the worker) whenever no update
-    is owed, until D_on holds N episodes and every update they are owed is done.  So the number of updates per
-    collected chunk is fixed, whatever the speeds of the learner and the worker.  ph.n_steps, 0 while unknown,
-    becomes the last step once D_on is full."""
-    k = ph.k0
-    while True:
-        owed = int(cfg.updates_per_chunk * ph.n_chunks)
-        full = ph.n_kept >= cfg.online_episodes
-        if full:
-            ph.n_steps = owed
-            if k >= owed:
-                return
-        elif k >= owed:                                   # nothing owed: more data first
-            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=True)
-            continue
-        elif ph.workers:                                  # whatever the worker has sent meanwhile
-            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=False)
-        k += 1
-        yield k
-
-
-def curve_point(ph, agent, cfg, spec, norm, logger, k):
-    """One point of the online learning curve: the policy as it would be deployed now (its EMA weights where
-    there is one, the deployment's x0 rule) on the curve's own episodes (rollouts.EVAL_SEED_BASE).  The
-    training's random streams are saved and restored around it, so the curve changes nothing it measures."""
-    streams = (torch.random.get_rng_state(), np.random.get_state(), random.getstate())
-    pol = copy.deepcopy(agent.policy).eval()
-    policy = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
-                         chunk_sampler(agent, pol, copy.deepcopy(agent.extra), cfg))
-    res, _ = evaluate(spec, policy, cfg.curve_episodes, cfg.seed, kind="curve")
-    torch.random.set_rng_state(streams[0])
-    np.random.set_state(streams[1])
-    random.setstate(streams[2])
-    logger.log(ph.name, k, {"curve/episodes": ph.n_kept, "curve/success": res["success"], "curve/avg": res["avg"]})
-    print(f"[{ph.name}] learning curve: {ph.n_kept} online episodes, success {res['success']:.0%} "
-          f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
-
-
-def sync_deployed(ph, agent):
-    """pi_deployed <- pi_theta (Algorithm 1, every N_sync steps), in process and in every worker."""
-    ph.deployed.load_state_dict(agent.policy.state_dict())
-    baselines.load_extra_state(ph.deployed_extra, baselines.extra_state_dict(agent.extra))
-    for w in ph.workers:
-        w.sync(ph.deployed)
-
-
 def toy_diagnostic(ph, agent, batch, cfg, k):
     """cos(FlowDPG update direction, BPTT-DPG gradient) on up to 64 rows, from its own x0 and t draws, so that
     training's random streams are not touched."""
@@ -424,57 +222,6 @@ def toy_diagnostic(ph, agent, batch, cfg, k):
                                 cfg.ode_steps, flowdpg_cfg(cfg), x0, t)
     ph.cos_history.append(c)
     return c
-
-
-def d_on_bc(ph, agent, cfg, k, n):
-    """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it collects?), with its
-    own draws (the "diagnostic" stream), so that the training's batches and noise are untouched."""
-    g = torch.Generator().manual_seed(seed_stream(cfg.seed, "diagnostic", k))
-    b = sample(ph.on_buf, n, g)
-    x0 = torch.randn(b["a"].shape, generator=g).to(b["a"].device)
-    t = torch.rand(len(x0), generator=g).to(b["a"].device)
-    with torch.no_grad():
-        f = flow_terms(agent.actor, b["s"], b["a"], x0, t)
-    return sq_norm(f["v_t"] - f["u_t"]).mean().item()
-
-
-def progress_text(ph, metrics):
-    """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the cosine."""
-    cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
-    qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
-    acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") + \
-        "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
-                                                                ("proj", "actor/proj_err", 3))
-                if key in metrics)
-    return acs + qs + cs + (f" D_on {ph.n_kept} episodes" if ph.online else "")
-
-
-def report_progress(ph, bar, k, metrics, t0):
-    """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain line about
-    every twentieth of the phase, with the elapsed time and the time left."""
-    bar.update(k - bar.n)
-    if not bar.disable:
-        bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
-        return
-    every = max(1, ph.n_steps // 20) if ph.n_steps else 500         # an episode budget: its length is not known
-    if k // every != (k - 1) // every or k == ph.n_steps:
-        done, spent = k - ph.k0, time.time() - t0
-        left = f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps else "D_on filling"
-        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: {progress_text(ph, metrics)}",
-              flush=True)
-
-
-def save_phase(ph, agent, k):
-    """The phase's checkpoint at step k: the agent, every random stream, D_on and the deployed policy."""
-    state = {"gen": ph.gen.get_state(), "pol_gen": ph.pol_gen.get_state(), "on_buf": ph.on_buf,
-             "n_eps": ph.n_episodes, "n_kept": ph.n_kept, "n_chunks": ph.n_chunks, "done": k == ph.n_steps}
-    if ph.online:
-        state.update(deployed=ph.deployed.state_dict(), deployed_extra=baselines.extra_state_dict(ph.deployed_extra))
-    if WORLD.size > 1:                                  # every rank's draws, for --resume under torchrun
-        state["rank_states"] = distributed.gather({"gen": ph.gen.get_state(), "pol_gen": ph.pol_gen.get_state(),
-                                                   "rng": rng_state()})
-    if WORLD.rank == 0:
-        save_ckpt(ph.path, agent, ph.name, k, state)
 
 
 def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm=None, sarm=None, deployed=None):
@@ -627,7 +374,7 @@ def run_one(cfg):
         # 5. evaluation (--resume --no-plots: a phase that had finished reports the evaluation saved with its
         # policy, the same numbers, instead of running the episodes again; the plots need the episodes)
         pol, pol_extra = copy.deepcopy(agent.policy).eval(), copy.deepcopy(agent.extra)
-        sampler = chunk_sampler(agent, pol, pol_extra, cfg)
+        sampler = baselines.chunk_sampler(agent.method, pol, pol_extra, cfg, agent.bcfg)
         saved = os.path.join(run, f"policy_{phase}.pt")
         if done_before and not cfg.plots and os.path.exists(saved):
             res, row_episodes, how = saved_evaluation(saved), None, f" (saved evaluation, {saved})"

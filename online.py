@@ -1,0 +1,112 @@
+"""The online phase's data (Algorithm alg:main, lines 15-19): the rollout workers, D_on's collection, the
+episode budget (--online-episodes), the learning curve (--eval-every), the deployed policy's syncs, and L_BC on
+D_on.  train.train_phase calls these with its Phase; the loop itself, and the update, stay in train.py.
+"""
+import copy
+import random
+
+import numpy as np
+import torch
+
+import baselines
+import distributed
+from config import sarm_rcfg, seed_stream
+from data import add_episodes, sample
+from distributed import WORLD
+from flowdpg import flow_terms, sq_norm
+from rollouts import RolloutWorker, evaluate, make_policy, rollout
+
+
+def start_workers(ph, agent, cfg, norm):
+    """Online, with --async-rollouts: the rollout workers (rank 0 holds them), each its own seed stream."""
+    use_worker = cfg.async_rollouts and not agent.extra and agent.method != "recap"
+    if cfg.async_rollouts and not use_worker:
+        print(f"[{ph.name}] in-process rollouts: the rollout worker runs the flow methods' policies only")
+    if use_worker and WORLD.rank == 0:
+        ph.workers = [RolloutWorker(cfg, norm, ph.deployed, seed_stream(cfg.seed, "online_episodes",
+                                                                        ph.n_episodes + 50_000_000 * i))
+                      for i in range(cfg.rollout_workers)]
+
+def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
+    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or need, waits for
+    one), or in process every rollout_every steps (need given, under an episode budget: exactly when need is
+    True).  Rank 0's episodes go to every rank: one D_on.  Under --online-episodes D_on takes no episode past
+    the budget."""
+    episodes = []
+    due = (ph.on_buf is None or (k - 1) % cfg.rollout_every == 0) if need is None else need
+    if ph.workers:
+        episodes = [e for i, w in enumerate(ph.workers) for e in w.poll(block=(ph.on_buf is None or bool(need))
+                                                                         and i == 0)]
+    elif WORLD.rank == 0 and due:
+        sampler = baselines.chunk_sampler(agent.method, ph.deployed, ph.deployed_extra, cfg, agent.bcfg)
+        policy = make_policy(ph.deployed, norm, cfg, ph.pol_gen, sampler, explore=True)
+        seeds = [seed_stream(cfg.seed, "online_episodes", ph.n_episodes + i) for i in range(cfg.rollout_episodes)]
+        episodes = rollout(spec, policy, seeds)
+    episodes = distributed.share(episodes)
+    if episodes:
+        ph.n_episodes += len(episodes)
+        kept = [e for e in episodes if not e["unstable"]]
+        if cfg.online_episodes:
+            kept = kept[:cfg.online_episodes - ph.n_kept]
+        ph.n_kept += len(kept)
+        ph.n_chunks += sum(len(e["plan_starts"]) for e in kept)
+        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes if len(kept) == len(episodes) else kept,
+                                                  cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm, cfg.oracle_reward,
+                                                  cfg.device, ph.name, cfg.online_execute == 0)
+
+def budget_steps(ph, agent, cfg, spec, norm, sarm):
+    """The online phase's steps under an episode budget (--online-episodes N): step k runs once
+    updates_per_chunk x (executed chunks in D_on) >= k, collecting (or waiting for the worker) whenever no update
+    is owed, until D_on holds N episodes and every update they are owed is done.  So the number of updates per
+    collected chunk is fixed, whatever the speeds of the learner and the worker.  ph.n_steps, 0 while unknown,
+    becomes the last step once D_on is full."""
+    k = ph.k0
+    while True:
+        owed = int(cfg.updates_per_chunk * ph.n_chunks)
+        full = ph.n_kept >= cfg.online_episodes
+        if full:
+            ph.n_steps = owed
+            if k >= owed:
+                return
+        elif k >= owed:                                   # nothing owed: more data first
+            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=True)
+            continue
+        elif ph.workers:                                  # whatever the worker has sent meanwhile
+            collect_rollouts(ph, agent, k + 1, cfg, spec, norm, sarm, need=False)
+        k += 1
+        yield k
+
+def curve_point(ph, agent, cfg, spec, norm, logger, k):
+    """One point of the online learning curve: the policy as it would be deployed now (its EMA weights where
+    there is one, the deployment's x0 rule) on the curve's own episodes (rollouts.EVAL_SEED_BASE).  The
+    training's random streams are saved and restored around it, so the curve changes nothing it measures."""
+    streams = (torch.random.get_rng_state(), np.random.get_state(), random.getstate())
+    pol = copy.deepcopy(agent.policy).eval()
+    policy = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
+                         baselines.chunk_sampler(agent.method, pol, copy.deepcopy(agent.extra), cfg,
+                                                 agent.bcfg))
+    res, _ = evaluate(spec, policy, cfg.curve_episodes, cfg.seed, kind="curve")
+    torch.random.set_rng_state(streams[0])
+    np.random.set_state(streams[1])
+    random.setstate(streams[2])
+    logger.log(ph.name, k, {"curve/episodes": ph.n_kept, "curve/success": res["success"], "curve/avg": res["avg"]})
+    print(f"[{ph.name}] learning curve: {ph.n_kept} online episodes, success {res['success']:.0%} "
+          f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
+
+def sync_deployed(ph, agent):
+    """pi_deployed <- pi_theta (Algorithm 1, every N_sync steps), in process and in every worker."""
+    ph.deployed.load_state_dict(agent.policy.state_dict())
+    baselines.load_extra_state(ph.deployed_extra, baselines.extra_state_dict(agent.extra))
+    for w in ph.workers:
+        w.sync(ph.deployed)
+
+def d_on_bc(ph, agent, cfg, k, n):
+    """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it collects?), with its
+    own draws (the "diagnostic" stream), so that the training's batches and noise are untouched."""
+    g = torch.Generator().manual_seed(seed_stream(cfg.seed, "diagnostic", k))
+    b = sample(ph.on_buf, n, g)
+    x0 = torch.randn(b["a"].shape, generator=g).to(b["a"].device)
+    t = torch.rand(len(x0), generator=g).to(b["a"].device)
+    with torch.no_grad():
+        f = flow_terms(agent.actor, b["s"], b["a"], x0, t)
+    return sq_norm(f["v_t"] - f["u_t"]).mean().item()
