@@ -13,6 +13,7 @@ import torch
 from test_train import ROOT, TINY, children_of, read_metrics, wait_gone
 
 import data
+import online
 import rollouts
 import train
 
@@ -48,13 +49,13 @@ def test_the_deployed_policy_is_synced_every_n_sync_steps(tmp_path, monkeypatch,
     step 6 the policy as of step 5, those of step 11 the policy as of step 10, and the checkpoint's deployed
     policy is the policy of step 10, not that of step 12."""
     rolled = []                                                        # the weights each rollout batch ran
-    real = train.make_policy
+    real = online.make_policy
 
     def spy(actor, norm, cfg, gen, sampler=None, explore=False):
         if explore:
             rolled.append(clone(actor))
         return real(actor, norm, cfg, gen, sampler, explore)
-    monkeypatch.setattr(train, "make_policy", spy)
+    monkeypatch.setattr(online, "make_policy", spy)
     run = str(tmp_path / "run")
     train.main(TINY + ["--method", "flowdpg", "--n-on", "12", "--ema-decay", "0.5", "--run-dir", run])
     assert sorted(online_steps) == list(range(1, 13))
@@ -106,8 +107,8 @@ def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypat
     argv = TINY + ["--method", "flowdpg", "--ckpt-every", "5", "--run-dir", run]
     real, calls = train.mixed_batch, []
 
-    def poisoned(off_buf, on_buf, n, ratio, gen):
-        b = real(off_buf, on_buf, n, ratio, gen)
+    def poisoned(off_buf, on_buf, n, ratio, gen, bc_rows="all"):
+        b = real(off_buf, on_buf, n, ratio, gen, bc_rows)
         if on_buf is not None:                                            # online
             calls.append(1)
             if len(calls) == 7:

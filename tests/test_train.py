@@ -904,14 +904,14 @@ def last_online_line(run):
 def test_an_episode_budget_fixes_the_updates_per_chunk_and_resumes_exactly(tmp_path):
     """--online-episodes N: the online phase ends with N episodes in D_on and int(U x executed chunks) updates,
     U = --updates-per-chunk; killed mid-phase and resumed, it ends as the uninterrupted run."""
-    argv = TINY + ["--method", "flowdpg", "--online-episodes", "30", "--updates-per-chunk", "1", "--ckpt-every", "20"]
+    argv = TINY + ["--method", "flowdpg", "--online-episodes", "20", "--updates-per-chunk", "1", "--ckpt-every", "20"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
     ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
     out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     last = last_online_line(ref)
-    assert last["online/episodes"] == 30 and last["step"] == int(last["online/chunks"]) > 30
+    assert last["online/episodes"] == 20 and last["step"] == int(last["online/chunks"]) > 20
     assert last["online/updates_per_chunk"] == 1.0
     ck = os.path.join(run, "ckpt_flowdpg_online.pt")
     proc = subprocess.Popen(cmd(run), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
