@@ -432,6 +432,9 @@ def run_cli(entry):
         sys.exit(f"error: {e}")
     except KeyboardInterrupt:
         sys.exit("interrupted: the last checkpoint is kept; rerun with --resume to continue")
+    except BrokenPipeError:                     # stdout closed early (| head): stop quietly, as a shell tool does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)
 
 
 if __name__ == "__main__":

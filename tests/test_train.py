@@ -686,17 +686,24 @@ def _kill_at(proc, cond, what, timeout=300):
     raise AssertionError(f"never killed {what}: exit code {proc.poll()}")
 
 
+def reference_run(tmp_path, argv):
+    """train.py with argv run to its end in tmp_path/ref (one torch thread); returns the command line, the
+    environment and the folders (cmd(run, *extra), env, ref, run) for a second run to interrupt and resume."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
+    ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
+    out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return cmd, env, ref, run
+
+
 @pytest.mark.slow
 def test_resume_after_three_kills_is_exact(tmp_path):
     """The toy with in-process rollouts is deterministic under a seed: killed (SIGKILL) mid-offline, between
     the offline and online phase, and mid-online, and resumed each time, it ends with the same results.json
     and the same final weights as an uninterrupted run."""
     argv = TINY + ["--n-off", "120", "--n-on", "60", "--ckpt-every", "20", "--rollout-every", "10"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
-    ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
-    out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
-    assert out.returncode == 0, out.stderr
+    cmd, env, ref, run = reference_run(tmp_path, argv)
     ck = lambda phase: os.path.join(run, f"ckpt_{phase}.pt")
     step = lambda phase: torch.load(ck(phase), weights_only=True)
     kills = [("mid-offline", lambda: 0 < step("flowdpg_offline")["step"] < 120),
@@ -905,11 +912,7 @@ def test_an_episode_budget_fixes_the_updates_per_chunk_and_resumes_exactly(tmp_p
     """--online-episodes N: the online phase ends with N episodes in D_on and int(U x executed chunks) updates,
     U = --updates-per-chunk; killed mid-phase and resumed, it ends as the uninterrupted run."""
     argv = TINY + ["--method", "flowdpg", "--online-episodes", "20", "--updates-per-chunk", "1", "--ckpt-every", "20"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = lambda run, *extra: [sys.executable, "train.py", *argv, "--run-dir", run, *extra]
-    ref, run = str(tmp_path / "ref"), str(tmp_path / "run")
-    out = subprocess.run(cmd(ref), cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
-    assert out.returncode == 0, out.stderr
+    cmd, env, ref, run = reference_run(tmp_path, argv)
     last = last_online_line(ref)
     assert last["online/episodes"] == 20 and last["step"] == int(last["online/chunks"]) > 20
     assert last["online/updates_per_chunk"] == 1.0
