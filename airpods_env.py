@@ -1,112 +1,29 @@
 """Dual-arm AirPods assembly in MuJoCo (paper Sec. 4, Fig. 1 `fig:task_overview`).
 
-Two 7-DoF Franka-like arms with parallel-jaw grippers assemble a charging case: the LEFT arm grasps and
-holds the case, the RIGHT arm opens the hinged lid, picks each pod from the tray and inserts it into its
-slot, closes the lid, then the LEFT arm places the case on the target pad. Eight stages, in the paper's
-order (Table `tab:main_airpods`):
+Two 7-DoF Franka-like arms with parallel-jaw grippers assemble a charging case: the LEFT arm grasps and holds
+the case, the RIGHT arm opens the lid, picks each pod from the tray and inserts it into its pocket, closes the
+lid, then the LEFT arm places the case on the pad. Eight stages, in the order of Table `tab:main_airpods`:
 
     1 grasp case   2 open case   3 grasp R pod   4 insert R pod
     5 grasp L pod  6 insert L pod  7 close case  8 place case
 
-The scene is an MJCF string built in this file (`build_mjcf`); nothing is downloaded.
+- Action (10,) in [-1, 1], per arm [dx, dy, dz, dyaw, gripper]: end-effector delta targets through
+  damped-least-squares IK to joint position servos, at CONTROL_HZ = 10 Hz (SUBSTEPS mj_step calls a step).
+  Out-of-range entries are clipped (info["action_clipped"]); NaN/inf or a wrong shape is a one-line ValueError.
+- Observation: the state (48,) float32 (OBS_LAYOUT; the stage is not in it), "relative" (97,) with
+  `relative_features`, or "pixels" (a dict of proprio and three cameras).
+- info["stage"] 0..8 from the privileged detector `detect_stage`, info["stage_flags"] and info["stage_reached"]
+  (8,) bools, info["success"]; success terminates, max_steps (600) truncates, reward = stage - previous stage.
+- `Task` / TASKS: "standard" (1.5 mm pocket clearance) and "easy" (5 mm, wider grasp radii, half the reset
+  randomisation), the task of train.py's CPU preset. AirPodsEnv(disturbance=...) adds one of DISTURBANCES
+  (Table `tab:q2_disturbance`). An unstable simulation sets info["unstable"] and terminates.
+- Gymnasium: importing this module registers `flowdpg/AirPods-v0` and `flowdpg/AirPodsEasy-v0`; render_mode
+  "rgb_array". MUJOCO_GL defaults to egl, read by mujoco at import: import this module first.
 
-Control choice
---------------
-Per-arm end-effector DELTA targets -> damped-least-squares (DLS) IK -> joint position actuators.
-Why: a flow-matching policy predicts chunks of H actions (docs/conventions.md, shapes (B, H, A)); a 10-D,
-normalised, Cartesian action is low-dimensional, the same for both arms, and smooth over a chunk, whereas
-14 joint targets are redundant (7-DoF) and arm-specific. The gripper always points down (top-down
-grasps); only yaw is controlled, which is all the task needs. The IK runs on a scratch MjData, warm-started
-from the previous joint target, with a null-space pull to a home posture; the arm bodies are gravity
-compensated (`gravcomp=1`) so the position servos track without steady-state sag.
-
-Action (10,) float, each entry in [-1, 1]; [left arm | right arm], per arm:
-    [0:3] dx, dy, dz  of the pinch-point target, world frame, scaled by DPOS_SCALE = 0.02 m per step
-    [3]   dyaw         of the gripper yaw target, scaled by DYAW_SCALE = 0.15 rad per step
-    [4]   gripper      > 0 close, <= 0 open (absolute command, not a delta)
-  Targets are integrated, clamped to a workspace box (WORKSPACE_LO/HI) and leashed to within LEASH = 0.04 m
-  of the measured pinch point. Out-of-range entries are CLIPPED to [-1, 1] (info["action_clipped"]);
-  NaN/inf or a wrong shape raise ValueError with a one-line message.
-  Control rate CONTROL_HZ = 10 Hz; physics dt = 0.002 s, SUBSTEPS = 50 mj_step calls per env step.
-
-Observation, state mode (default): float32 (48,), layout OBS_LAYOUT (the privileged stage is NOT in it):
-    [0:13]  left arm:  pinch pos (3), sin/cos yaw (2), gripper opening in [0,1] (1), joint pos (7)
-    [13:26] right arm: same
-    [26:34] case: pos of the case frame origin (bottom centre) (3), quat wxyz with w >= 0 (4), lid angle rad (1)
-    [34:41] R pod: pos (3), quat (4)          [41:48] L pod: pos (3), quat (4)
-  Relative mode (obs_mode="relative"): float32 (97,), the 48 above and then relative_features(state) (49,):
-  hand-to-object offsets and yaws, each pod's offset from its seat in the case frame, the case against the place
-  pad, all computed from the 48 numbers (a pure function, so a dataset of states gets them without a re-run).
-  Pixel mode (obs_mode="pixels"): dict {"state": proprio (26,) float32 = [0:26] above,
-  "front", "wrist_left", "wrist_right": uint8 (S, S, 3)}, rendered offscreen (MUJOCO_GL=egl); its
-  observation_space is a gymnasium.spaces.Dict of those Boxes. The state Boxes are (-inf, inf): object
-  positions and joint angles have no hard bound (gymnasium's check_env warns about that, and only that).
-
-Insertion tolerance
--------------------
-Pods are boxes with half extents POD_HALF = (5, 11, 20) mm; each slot is a real pocket in the case built
-from box walls, with CLEARANCE = 1.5 mm per side (pocket half extents 6.5 x 12.5 mm, 42 mm deep, no chamfer).
-A pod enters only when its centre is within about +-1.5 mm of the pocket axis and its yaw within about
-7 deg (0.0015 / 0.011 rad, less when also offset); otherwise its bottom face lands on the rim.
-
-Grasping (simplification, stated honestly)
-------------------------------------------
-Arm and finger geoms do not collide with anything (visual + mass only). A grasp is a weld equality
-(hand <-> case/pod) or a connect equality (hand <-> lid tab) that is switched on at the closing edge of the
-gripper command when the pinch point is within GRASP_RADIUS (12 mm pods and lid tab, 15 mm case) of the
-object's grasp site and, for the case and pods, the finger axis is within GRASP_YAW_TOL = 25 deg of the
-object's grasp axis and the object is upright (tilt < 30 deg). Closing with nothing in reach grasps nothing
-until the gripper is opened and closed again.
-It is switched off when the gripper opens. The weld keeps the relative pose at the moment of grasping, so
-grasp errors carry over into the insertion. Objects collide with the table, tray, case pockets and lid;
-arms cannot push anything (the pinch target is kept >= 8 mm above the table by the workspace clamp).
-
-Randomisation (reset): case origin (0.50, 0.08) +- 0.02 m in x and y, yaw +- 0.25 rad; each pod
-+- 0.01 m around its tray spot (tray at (0.50, -0.12), R pod at tray y - 0.03, L pod at y + 0.03), yaw +- 0.25 rad.
-Lid hinge: range [0, 1.92] rad, frictionloss 0.02 N m (about 6x the lid's gravity torque), so it stays put.
-
-Task difficulty (`Task`, AirPodsEnv(task=...)): everything above is TASKS["standard"]. TASKS["easy"], the
-task of train.py's CPU preset, widens the pocket clearance to 5 mm per side, doubles the grasp capture radii
-and halves the reset randomisation (case +- 0.01 m, +- 0.12 rad; pods +- 5 mm, +- 0.12 rad). It exists for the
-small CPU policy and budget (why: docs/experiments.md); it keeps all eight stages and their contact (pods still
-enter real pockets), with looser tolerances.
-
-Stages (privileged detector `detect_stage`, reads sim state only): info["stage"] in 0..8 is the largest k
-whose condition C_k holds:
-    C1 case held                      C2 C1 + lid open (> 1.3 rad)          C3 C2 + R pod held (not seated)
-    C4 case held, lid not closed, R pod seated                              C5 C4 + L pod held (not seated)
-    C6 C4 + L pod seated (lid "not closed", so closing the lid does not dip the stage)
-    C7 case held, both pods seated, lid closed (< 0.05 rad)
-    C8 both pods seated, lid closed, case released upright on the target pad (within 3 cm of PLACE_POS)
-  "Seated" = pod centre within CLEARANCE + 1 mm of the pocket axis, bottom within 6 mm of the pocket floor,
-  tilt < 10 deg (`pod_seated`).  info["stage_flags"] (8,) bool are the
-stages complete now (k < stage); info["stage_reached"] (8,) bool are the stages ever reached this episode.
-Failures do not end the episode; success (stage 8) terminates it; the time limit (max_steps = 600 = 60 s)
-truncates it. reward = stage - previous stage (negative when a stage is undone).
-
-Disturbances (paper Table `tab:q2_disturbance`), AirPodsEnv(disturbance=...), each fires once per episode:
-    "regrasp"     stage 3 reached and R pod lifted 3 cm: the pod is released and put back in the tray.
-    "reopen"      stage 2 reached and lid released: the lid is set closed (open/closed state inverted).
-    "reinsert"    stage 4 reached, R pod released: the pod is pulled out and stood on the table beside the case.
-    "adapt_grasp" stage 2, a free hand within 0.10 m of the R pod: the tray is reshuffled (pods swap spots).
-
-Instability: non-finite state, a MuJoCo BADQACC/BADQPOS/BADQVEL warning, or |qvel| > 100 sets
-info["unstable"] = True and terminated = True; any further step() raises RuntimeError until reset().
-
-Scripted demonstrations, datasets, media and the CLI live beside this file in `airpods_demos.py`.
-
-Gymnasium API: `AirPodsEnv` is a `gymnasium.Env`. Importing this module registers `flowdpg/AirPods-v0`
-(task="standard") and `flowdpg/AirPodsEasy-v0` (task="easy"); `gymnasium.make(id, **kwargs)` passes the other
-constructor arguments (obs_mode, image_size, disturbance, ...). No TimeLimit wrapper is added: the env
-truncates at max_steps itself. reset(seed=, options=) seeds Gymnasium's `self.np_random` (the same stream as
-`np.random.default_rng(seed)`, so seeded episodes are unchanged; an unseeded reset continues the stream, which
-the disturbances also draw from) and returns (obs, info); options is accepted and unused.
-
-Rendering: render_mode "rgb_array" (the only mode) -> render() returns the front camera, uint8
-(*render_size, 3) = (480, 640, 3) by default. render() returns that frame for render_mode=None too (existing
-callers build the env without a render mode), unlike Gymnasium's convention of None there; render(camera=...)
-and render_camera(camera, h, w) give the other cameras. MUJOCO_GL defaults to egl here, but mujoco reads it at
-import; import this module before mujoco (or set MUJOCO_GL yourself) to get offscreen rendering.
+The scene is an MJCF string built here (`build_mjcf`); nothing is downloaded. docs/airpods_env.md gives the
+control choice, the tolerances, the grasp model (weld equalities, stated as a simplification), the reset
+randomisation, each stage's condition, the disturbances, the instability rule and rendering. The scripted
+demonstrator, datasets, media and the command line are in airpods_scripted.py and airpods_demos.py.
 """
 from __future__ import annotations
 
