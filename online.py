@@ -27,6 +27,7 @@ def start_workers(ph, agent, cfg, norm):
                                                                         ph.n_episodes + 50_000_000 * i))
                       for i in range(cfg.rollout_workers)]
 
+
 def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
     """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or need, waits for
     one), or in process every rollout_every steps (need given, under an episode budget: exactly when need is
@@ -44,15 +45,17 @@ def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
         episodes = rollout(spec, policy, seeds)
     episodes = distributed.share(episodes)
     if episodes:
-        ph.n_episodes += len(episodes)
-        kept = [e for e in episodes if not e["unstable"]]
-        if cfg.online_episodes:
-            kept = kept[:cfg.online_episodes - ph.n_kept]
-        ph.n_kept += len(kept)
-        ph.n_chunks += sum(len(e["plan_starts"]) for e in kept)
-        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes if len(kept) == len(episodes) else kept,
-                                                  cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm, cfg.oracle_reward,
-                                                  cfg.device, ph.name, cfg.online_execute == 0)
+        ph.n_episodes += len(episodes)                     # every episode drawn: the next env seeds follow on
+        stable = [e for e in episodes if not e["unstable"]]     # add_episodes reports and drops the others
+        room = cfg.online_episodes - ph.n_kept if cfg.online_episodes else len(stable)
+        if len(stable) > room:                             # the budget is met: nothing past it
+            episodes = stable = stable[:room]
+        ph.n_kept += len(stable)
+        ph.n_chunks += sum(len(e["plan_starts"]) for e in stable)
+        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg),
+                                                  norm, cfg.oracle_reward, cfg.device, ph.name,
+                                                  cfg.online_execute == 0)
+
 
 def budget_steps(ph, agent, cfg, spec, norm, sarm):
     """The online phase's steps under an episode budget (--online-episodes N): step k runs once
@@ -76,6 +79,7 @@ def budget_steps(ph, agent, cfg, spec, norm, sarm):
         k += 1
         yield k
 
+
 def curve_point(ph, agent, cfg, spec, norm, logger, k):
     """One point of the online learning curve: the policy as it would be deployed now (its EMA weights where
     there is one, the deployment's x0 rule) on the curve's own episodes (rollouts.EVAL_SEED_BASE).  The
@@ -93,12 +97,14 @@ def curve_point(ph, agent, cfg, spec, norm, logger, k):
     print(f"[{ph.name}] learning curve: {ph.n_kept} online episodes, success {res['success']:.0%} "
           f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
 
+
 def sync_deployed(ph, agent):
     """pi_deployed <- pi_theta (Algorithm 1, every N_sync steps), in process and in every worker."""
     ph.deployed.load_state_dict(agent.policy.state_dict())
     baselines.load_extra_state(ph.deployed_extra, baselines.extra_state_dict(agent.extra))
     for w in ph.workers:
         w.sync(ph.deployed)
+
 
 def d_on_bc(ph, agent, cfg, k, n):
     """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it collects?), with its

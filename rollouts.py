@@ -25,7 +25,7 @@ from reports import progress_bar, write_disturbance_table, write_table
 # ============================================================================ policy, rollouts, evaluation
 def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
     """obs (n, O) raw -> action chunk (n, H, A) raw, by the Euler ODE solve of actor (no critic at inference),
-    or by sampler(s, x0) where given (a baseline's policy, train.chunk_sampler); only the chunk's first
+    or by sampler(s, x0) where given (a baseline's policy, baselines.chunk_sampler); only the chunk's first
     cfg.execute actions are returned (receding horizon; 0 = the whole chunk).  cfg.x0_zero starts every solve
     at x0 = 0 at deployment; explore=True (the online phase's data collection) draws x0 ~ N(0, sigma^2 I),
     sigma = cfg.explore_sigma, unless cfg.explore_x0 is False, which keeps the deployment's rule, and executes
@@ -40,8 +40,8 @@ def make_policy(actor, norm, cfg, gen, sampler=None, explore=False):
         x0 = torch.randn(len(obs), cfg.horizon, actor.cfg.action_dim, generator=gen).to(cfg.device)
         if cfg.x0_zero and not (explore and cfg.explore_x0):   # still a pure ODE solve, from the noise's mean
             x0 = torch.zeros_like(x0)
-        elif explore and cfg.explore_x0 and getattr(cfg, "explore_sigma", 1.0) != 1.0:   # x0 ~ N(0, sigma^2 I)
-            x0 = cfg.explore_sigma * x0
+        elif explore and cfg.explore_x0:                           # x0 ~ N(0, sigma^2 I); an older run: sigma 1
+            x0 = getattr(cfg, "explore_sigma", 1.0) * x0
         return norm.unact(sampler(s, x0).cpu().numpy())[:, :n_exec or cfg.horizon]
     return act
 

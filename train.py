@@ -241,7 +241,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
     diagnose = cfg.env == "toy" and agent.method in ("flowdpg", "bptt", "adjoint") and WORLD.rank == 0
     curve = online and cfg.eval_every > 0 and WORLD.rank == 0        # the learning curve (--eval-every)
-    next_curve = (ph.n_kept // cfg.eval_every + 1) * cfg.eval_every if curve else 0
+    due_after = lambda n: (n // cfg.eval_every + 1) * cfg.eval_every  # the next point's D_on size
+    next_curve = due_after(ph.n_kept) if curve else 0
     if curve and ph.k0 == 0:
         curve_point(ph, agent, cfg, spec, norm, logger, 0)             # the offline policy, 0 online episodes
     budget = online and cfg.online_episodes > 0                      # the episode budget (--online-episodes)
@@ -255,7 +256,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                 collect_rollouts(ph, agent, k, cfg, spec, norm, sarm)              # D_on <- rollouts of pi_deployed
             if curve and ph.n_kept >= next_curve:
                 curve_point(ph, agent, cfg, spec, norm, logger, k)     # logged at step k, after k - 1 updates
-                next_curve = (ph.n_kept // cfg.eval_every + 1) * cfg.eval_every
+                next_curve = due_after(ph.n_kept)
             batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen,  # offline: D_on is None
                                 cfg.online_bc_rows)
             for opt, lr in ((agent.opt_actor, cfg.lr_actor), (agent.opt_critic, cfg.lr_critic)):
