@@ -816,6 +816,31 @@ def test_branch_online_reruns_the_online_phase_alone_from_the_offline_checkpoint
     assert not os.path.exists(tmp_path / "bad")
 
 
+def test_extend_offline_equals_the_longer_run_from_the_start(tmp_path):
+    """tools.extend_offline: a run trained to N_off 20 and extended to 30 has the offline policies, weights
+    and evaluations of a run trained to 30 from the start; a smaller N_off is refused before anything is
+    written."""
+    from tools import extend_offline
+    short, longer, direct = (str(tmp_path / n) for n in ("short", "longer", "direct"))
+    offline_only = TINY + ["--n-on", "0"]
+    train.main(offline_only + ["--run-dir", short, "--method", "bc,flowdpg"])
+    extended = extend_offline.main([short, longer, "--n-off", "30"])
+    reference = train.main(offline_only + ["--run-dir", direct, "--method", "bc,flowdpg", "--n-off", "30"])
+    assert list(extended) == list(reference) == ["BC", "FlowDPG (offline)"]
+    for row in reference:
+        assert extended[row] == pytest.approx(reference[row]), row
+    for name in ("ckpt_bc_offline.pt", "ckpt_flowdpg_offline.pt"):
+        a, b = (torch.load(os.path.join(d, name), weights_only=True) for d in (longer, direct))
+        assert a["step"] == b["step"] == 30 and a["done"] and b["done"]
+        for key in a["actor"]:
+            assert torch.equal(a["actor"][key], b["actor"][key]), (name, key)
+    steps = [r["step"] for r in read_metrics(longer) if r["phase"] == "flowdpg_offline"]
+    assert steps == [r["step"] for r in read_metrics(direct) if r["phase"] == "flowdpg_offline"]
+    with pytest.raises(ValueError, match="must be larger"):
+        extend_offline.main([short, str(tmp_path / "bad"), "--n-off", "20"])
+    assert not os.path.exists(tmp_path / "bad")
+
+
 def test_resume_takes_the_saved_config_and_refuses_what_it_cannot_change(tmp_path, capsys):
     """--resume reads the run folder's config.json: no flag needs typing again; a flag that changes what the
     finished phases read is refused naming it; the evaluation and the online budget may change; a folder with
