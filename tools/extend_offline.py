@@ -17,11 +17,11 @@ import json
 import os
 import sys
 
+import torch
+
 from checkpoints import safe_load
 from config import Config
 from train import run_one
-
-import torch
 
 
 def extend(src, dst, n_off):
