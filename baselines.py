@@ -22,7 +22,8 @@ and nothing else, so the critic head (and a frozen base) never receives a .grad;
 a graph.  A method's own hyper-parameters are in BaselineConfig; the paper gives none, so each default is the
 cited paper's / reference code's where one exists, else ours (marked "ours").
 
-Interface (train.py): METHODS, FAMILY, FROZEN_BASE, BaselineConfig, make_extra, actor_update, sample_chunk;
+Interface (train.py): the table BASELINES (and METHODS, FAMILY, FROZEN_BASE read from it), BaselineConfig,
+make_extra, actor_update, sample_chunk;
 make_recap_actor builds RECAP's (S + 2)-input actor; extra_state_dict / load_extra_state checkpoint `extra`.
 """
 import copy
@@ -36,12 +37,6 @@ import torch.nn as nn
 from dit import VelocityField, euler_integrate, sample_actions
 from flowdpg import bcast, check_chunk_shapes, flow_terms, q_gradient, sq_norm
 from iql import ema_update, mlp
-
-METHODS = ("rabc", "awr", "recap", "dsrl", "pld", "rlt", "qam")
-FAMILY = {"rabc": "value-conditioning", "awr": "value-conditioning", "recap": "value-conditioning",
-          "dsrl": "auxiliary-module", "pld": "auxiliary-module", "rlt": "auxiliary-module",
-          "qam": "critic-gradient"}
-FROZEN_BASE = {"dsrl", "pld", "rlt"}      # these start from the trained BC actor, which stays frozen
 
 
 @dataclass
@@ -451,8 +446,84 @@ def qam_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
     return metrics
 
 
-UPDATES = {"rabc": rabc_update, "awr": awr_update, "recap": recap_update, "dsrl": dsrl_update, "pld": pld_update,
-           "rlt": rlt_update, "qam": qam_update}
+# ============================================================================ the table of baselines
+# Each baseline's own modules and optimisers (AdamW at lr): f(actor, S, C, bcfg, opt, device) -> dict, where
+# S is the state size, C = H * A the flattened chunk and opt(*modules) makes an optimiser.
+def rabc_modules(actor, S, C, bcfg, opt, device):
+    return {"stats": {"n": 0, "mean": 0.0, "m2": 0.0}}        # running progress-delta statistics (Eq. 8)
+
+
+def no_modules(actor, S, C, bcfg, opt, device):
+    return {}
+
+
+def dsrl_modules(actor, S, C, bcfg, opt, device):
+    na, nc = (mlp(S, bcfg.hidden, bcfg.layers, out=C).to(device),
+              mlp(S + C, bcfg.hidden, bcfg.layers).to(device))
+    return {"noise_actor": na, "noise_critic": nc, "opt_noise_actor": opt(na), "opt_noise_critic": opt(nc)}
+
+
+def pld_modules(actor, S, C, bcfg, opt, device):
+    res = zero_last(mlp(S + C, bcfg.hidden, bcfg.layers, out=C)).to(device)
+    return {"residual": res, "opt_residual": opt(res)}
+
+
+def rlt_modules(actor, S, C, bcfg, opt, device):
+    hid, lay, z = bcfg.hidden, bcfg.layers, bcfg.rlt_z_dim
+    enc, dec = mlp(actor.cfg.dim, hid, lay, out=z).to(device), mlp(z, hid, lay, out=C).to(device)
+    ah = zero_last(mlp(z + C, hid, lay, out=C)).to(device)
+    return {"encoder": enc, "decoder": dec, "actor_head": ah, "opt_token": opt(enc, dec), "opt_head": opt(ah)}
+
+
+def qam_modules(actor, S, C, bcfg, opt, device):
+    extra = {"base": copy.deepcopy(actor).requires_grad_(False)}
+    if bcfg.qam_train_base:
+        bc = copy.deepcopy(actor).requires_grad_(True)
+        extra.update(bc=bc, opt_bc=opt(bc))
+    return extra
+
+
+# Each baseline's deployed chunk: f(actor, extra, s, x0, T, bcfg) -> (B, H, A), without a graph.
+def ode_chunk(actor, extra, s, x0, T, bcfg):
+    return sample_actions(actor, s, T, x0=x0)                       # rabc, awr, qam: the flow's ODE
+
+
+def recap_chunk(actor, extra, s, x0, T, bcfg):
+    return euler_integrate(lambda x, t, s_: recap_velocity(actor, x, t, s_, bcfg.recap_w), s, x0, T)
+
+
+def dsrl_chunk(actor, extra, s, x0, T, bcfg):
+    return sample_actions(actor, s, T, x0=dsrl_noise(actor, extra, s, bcfg) + bcfg.dsrl_sample_std * x0)
+
+
+def pld_deployed(actor, extra, s, x0, T, bcfg):
+    return pld_chunk(extra, s, sample_actions(actor, s, T, x0=x0), bcfg)[0]
+
+
+def rlt_deployed(actor, extra, s, x0, T, bcfg):
+    return rlt_chunk(extra, rlt_token(actor, extra, s), sample_actions(actor, s, T, x0=x0))[0]
+
+
+# name: its family (Table main_airpods), its own modules, its actor step, its deployed chunk; frozen_base:
+# it starts from the trained BC actor, which stays frozen; state_plus: inputs its actor reads besides s;
+# batch_keys: what its step reads besides s and a.
+BASELINES = {
+    "rabc": dict(family="value-conditioning", modules=rabc_modules, update=rabc_update, chunk=ode_chunk,
+                 batch_keys=("phi", "phi_next")),
+    "awr": dict(family="value-conditioning", modules=no_modules, update=awr_update, chunk=ode_chunk),
+    "recap": dict(family="value-conditioning", modules=no_modules, update=recap_update, chunk=recap_chunk,
+                  state_plus=2),
+    "dsrl": dict(family="auxiliary-module", modules=dsrl_modules, update=dsrl_update, chunk=dsrl_chunk,
+                 frozen_base=True),
+    "pld": dict(family="auxiliary-module", modules=pld_modules, update=pld_update, chunk=pld_deployed,
+                frozen_base=True),
+    "rlt": dict(family="auxiliary-module", modules=rlt_modules, update=rlt_update, chunk=rlt_deployed,
+                frozen_base=True),
+    "qam": dict(family="critic-gradient", modules=qam_modules, update=qam_update, chunk=ode_chunk),
+}
+METHODS = tuple(BASELINES)
+FAMILY = {m: b["family"] for m, b in BASELINES.items()}
+FROZEN_BASE = {m for m, b in BASELINES.items() if b.get("frozen_base")}
 
 
 # ============================================================================ interface
@@ -461,37 +532,17 @@ def make_extra(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu")
     (S + 2)-input VelocityField of make_recap_actor; for FROZEN_BASE methods, the trained BC actor."""
     check_method(method)
     cfg = actor.cfg
-    S = obs_dim + (2 if method == "recap" else 0)
+    S = obs_dim + BASELINES[method].get("state_plus", 0)
     if (cfg.state_dim, cfg.horizon, cfg.action_dim) != (S, horizon, act_dim):
         raise ValueError(f"{method}: actor has (state_dim, horizon, action_dim) = ({cfg.state_dim}, {cfg.horizon}, "
                          f"{cfg.action_dim}), expected ({S}, {horizon}, {act_dim})"
                          + (" (recap's actor reads [s, is_good, is_known]: use make_recap_actor)"
-                            if method == "recap" else ""))
-    C, hid, lay = horizon * act_dim, bcfg.hidden, bcfg.layers
+                            if BASELINES[method].get("state_plus") else ""))
 
     def opt(*mods):
         return torch.optim.AdamW([p for mod in mods for p in mod.parameters()], lr=lr, weight_decay=bcfg.weight_decay)
 
-    if method == "rabc":
-        return {"stats": {"n": 0, "mean": 0.0, "m2": 0.0}}        # running progress-delta statistics (Eq. 8)
-    if method in ("awr", "recap"):
-        return {}
-    if method == "dsrl":
-        na, nc = mlp(obs_dim, hid, lay, out=C).to(device), mlp(obs_dim + C, hid, lay).to(device)
-        return {"noise_actor": na, "noise_critic": nc, "opt_noise_actor": opt(na), "opt_noise_critic": opt(nc)}
-    if method == "pld":
-        res = zero_last(mlp(obs_dim + C, hid, lay, out=C)).to(device)
-        return {"residual": res, "opt_residual": opt(res)}
-    if method == "rlt":
-        z = bcfg.rlt_z_dim
-        enc, dec = mlp(cfg.dim, hid, lay, out=z).to(device), mlp(z, hid, lay, out=C).to(device)
-        ah = zero_last(mlp(z + C, hid, lay, out=C)).to(device)
-        return {"encoder": enc, "decoder": dec, "actor_head": ah, "opt_token": opt(enc, dec), "opt_head": opt(ah)}
-    extra = {"base": copy.deepcopy(actor).requires_grad_(False)}   # qam
-    if bcfg.qam_train_base:
-        bc = copy.deepcopy(actor).requires_grad_(True)
-        extra.update(bc=bc, opt_bc=opt(bc))
-    return extra
+    return BASELINES[method]["modules"](actor, obs_dim, horizon * act_dim, bcfg, opt, device)
 
 
 def actor_update(method, actor, opt_actor, extra, head, batch, bcfg, k, ode_steps, grad_clip):
@@ -500,12 +551,12 @@ def actor_update(method, actor, opt_actor, extra, head, batch, bcfg, k, ode_step
     opt_actor untouched; no method steps or differentiates the critic head.  k (the learner step) is unused by
     these methods.  Returns float metrics prefixed "actor/"."""
     check_method(method)
-    cfg = actor.cfg
-    check_batch(batch, cfg.state_dim - (2 if method == "recap" else 0), cfg.horizon, cfg.action_dim,
-                ("phi", "phi_next") if method == "rabc" else ())
+    cfg, entry = actor.cfg, BASELINES[method]
+    check_batch(batch, cfg.state_dim - entry.get("state_plus", 0), cfg.horizon, cfg.action_dim,
+                entry.get("batch_keys", ()))
     if ode_steps <= 0:
         raise ValueError(f"ode_steps must be positive, got {ode_steps}")
-    return UPDATES[method](actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
+    return entry["update"](actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
 
 
 @torch.no_grad()
@@ -515,16 +566,7 @@ def sample_chunk(method, actor, extra, s, x0, ode_steps, bcfg):
     pi_w(s) (+ dsrl_sample_std x0); pld / rlt: the frozen ODE from x0, then their refinement."""
     check_method(method)
     check_chunk_shapes(s, x0)
-    if method in ("rabc", "awr", "qam"):
-        return sample_actions(actor, s, ode_steps, x0=x0)
-    if method == "recap":
-        return euler_integrate(lambda x, t, s_: recap_velocity(actor, x, t, s_, bcfg.recap_w), s, x0, ode_steps)
-    if method == "dsrl":
-        return sample_actions(actor, s, ode_steps, x0=dsrl_noise(actor, extra, s, bcfg) + bcfg.dsrl_sample_std * x0)
-    a_base = sample_actions(actor, s, ode_steps, x0=x0)
-    if method == "pld":
-        return pld_chunk(extra, s, a_base, bcfg)[0]
-    return rlt_chunk(extra, rlt_token(actor, extra, s), a_base)[0]                   # rlt
+    return BASELINES[method]["chunk"](actor, extra, s, x0, ode_steps, bcfg)
 
 
 def extra_state_dict(extra):

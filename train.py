@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 import baselines
+import config
 import distributed
 from checkpoints import (
     Logger,
@@ -102,10 +103,12 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     frozen BC policy (baselines.FROZEN_BASE) start from a copy of base, the trained BC actor."""
     dcfg = DiTConfig(horizon=cfg.horizon, action_dim=act_dim, state_dim=obs_dim, dim=cfg.dit_dim,
                      depth=cfg.dit_depth, heads=cfg.dit_heads)
-    if method in baselines.FROZEN_BASE:
+    entry = baselines.BASELINES.get(method, {})
+    if entry.get("frozen_base"):
         actor = copy.deepcopy(base).train()
     else:
-        actor = (baselines.make_recap_actor(dcfg) if method == "recap" else VelocityField(dcfg)).to(cfg.device)
+        actor = VelocityField(dataclasses.replace(dcfg, state_dim=obs_dim + entry.get("state_plus", 0)))
+        actor = actor.to(cfg.device)
     head = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device).eval()  # train mode: update()
     opt_actor = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor, weight_decay=cfg.weight_decay, fused=True)
     critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
@@ -113,7 +116,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     ema = copy.deepcopy(actor).requires_grad_(False) if cfg.ema_decay > 0 else None
     bcfg = baseline_cfg(cfg)
     extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor, cfg.device) \
-        if method in baselines.METHODS else {}
+        if entry else {}
     return Agent(actor, head, opt_actor, opt_critic, method, ema, extra, bcfg,
                  CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon, cfg.critic_action_noise))
 
@@ -125,39 +128,73 @@ def lr_factor(cfg, k, n_steps, online):
     return f * (cfg.online_lr_scale if online else 1.0)
 
 
-def actor_step(agent: Agent, batch, cfg, k, diagnostics=True):
-    """The actor half of a learner step: the method's loss, one optimiser step, then the EMA of the weights."""
-    fcfg = flowdpg_cfg(cfg)
-    lam = 0.0 if agent.method == "bc" else lambda_schedule(k, cfg.lambda_max, cfg.n_warmup)
-    q_fn = lambda s, a: agent.head.q_min(s, a)
-    # ---- actor: Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)
-    agent.opt_actor.zero_grad(set_to_none=True)
-    if agent.method in baselines.METHODS:      # the comparison of Table main_airpods (baselines.py)
-        metrics = baselines.actor_update(agent.method, agent.actor, agent.opt_actor, agent.extra, agent.head, batch,
-                                         agent.bcfg, k, cfg.ode_steps, cfg.grad_clip)
-        ema_step(agent, cfg)
-        return metrics
-    v = agent.actor_fwd or agent.actor      # DDP(actor) under torchrun: backward averages over the ranks
-    if agent.method in ("bc", "flowdpg"):
-        loss, metrics = flowdpg_loss(v, q_fn, batch["s"], batch["a"], lam, fcfg, diagnostics=diagnostics,
-                                     bc_mask=batch.get("bc_mask"))
-        loss.backward()
-    else:                                   # vanilla DPG through the ODE (App. A), blended with L_BC
-        loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, fcfg,   # (1 - lam) L_BC + mu L_cons
-                                     bc_mask=batch.get("bc_mask"))
-        x0 = torch.randn_like(batch["a"])
-        if agent.method == "bptt":
-            dpg, _, q = dpg_bptt_loss(v, q_fn, batch["s"], x0, cfg.ode_steps)
-            scale = lam / (q.abs().mean().item() + 1e-6)
-            (loss + scale * dpg).backward()
-        else:
-            loss.backward()
-            grads, _, q = dpg_adjoint_grad(agent.actor, q_fn, batch["s"], x0, cfg.ode_steps)
-            grads = [g * (lam / (q.abs().mean().item() + 1e-6)) for g in grads]   # this rank's TD3+BC scale
-            add_grads(list(agent.actor.parameters()), distributed.average_grads(grads))  # autograd.grad bypasses DDP
-        metrics["actor/q_policy"] = q.mean().item()
+# ============================================================================ the methods
+# Each method's actor step: its loss, its backward pass and its optimiser step, -> metrics.  v is the
+# actor as the loss calls it (DDP(actor) under torchrun, so that backward averages over the ranks).
+def clip_and_step(agent, cfg, metrics):
     metrics["actor/grad_norm"] = torch.nn.utils.clip_grad_norm_(agent.actor.parameters(), cfg.grad_clip).item()
     agent.opt_actor.step()
+    return metrics
+
+
+def flow_actor(agent, v, batch, cfg, k, lam, diagnostics):
+    """bc (lam = 0) and flowdpg: Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)."""
+    loss, metrics = flowdpg_loss(v, agent.head.q_min, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
+                                 diagnostics=diagnostics, bc_mask=batch.get("bc_mask"))
+    loss.backward()
+    return clip_and_step(agent, cfg, metrics)
+
+
+def bptt_actor(agent, v, batch, cfg, k, lam, diagnostics):
+    """Vanilla DPG through the T Euler steps by autograd (App. A), TD3+BC-scaled, plus (1 - lam) L_BC and
+    mu_cons L_cons."""
+    loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
+                                 bc_mask=batch.get("bc_mask"))
+    dpg, _, q = dpg_bptt_loss(v, agent.head.q_min, batch["s"], torch.randn_like(batch["a"]), cfg.ode_steps)
+    scale = lam / (q.abs().mean().item() + 1e-6)
+    (loss + scale * dpg).backward()
+    metrics["actor/q_policy"] = q.mean().item()
+    return clip_and_step(agent, cfg, metrics)
+
+
+def adjoint_actor(agent, v, batch, cfg, k, lam, diagnostics):
+    """The same gradient as bptt_actor by the adjoint recursion, one Euler step's graph at a time (App. A)."""
+    loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
+                                 bc_mask=batch.get("bc_mask"))
+    loss.backward()
+    x0 = torch.randn_like(batch["a"])
+    grads, _, q = dpg_adjoint_grad(agent.actor, agent.head.q_min, batch["s"], x0, cfg.ode_steps)
+    grads = [g * (lam / (q.abs().mean().item() + 1e-6)) for g in grads]       # this rank's TD3+BC scale
+    add_grads(list(agent.actor.parameters()), distributed.average_grads(grads))  # autograd.grad bypasses DDP
+    metrics["actor/q_policy"] = q.mean().item()
+    return clip_and_step(agent, cfg, metrics)
+
+
+def baseline_actor(agent, v, batch, cfg, k, lam, diagnostics):
+    """A baseline of Table main_airpods: its own step and optimisers (baselines.BASELINES)."""
+    return baselines.actor_update(agent.method, agent.actor, agent.opt_actor, agent.extra, agent.head, batch,
+                                  agent.bcfg, k, cfg.ode_steps, cfg.grad_clip)
+
+
+# name: its actor step; critic: it learns the twin critics and V (BC does not, and its lam is 0); online: it
+# has an online phase (BC is the offline reference); dpg: it follows grad_a Q, so the toy logs the cosine of
+# its update with BPTT-DPG's
+METHODS = {
+    "bc": dict(actor=flow_actor, critic=False, online=False, dpg=False),
+    "flowdpg": dict(actor=flow_actor, critic=True, online=True, dpg=True),
+    "bptt": dict(actor=bptt_actor, critic=True, online=True, dpg=True),
+    "adjoint": dict(actor=adjoint_actor, critic=True, online=True, dpg=True),
+    **{m: dict(actor=baseline_actor, critic=True, online=True, dpg=False) for m in baselines.BASELINES},
+}
+assert tuple(METHODS) == config.METHODS, "config.METHODS names the methods of this table"
+
+
+def actor_step(agent: Agent, batch, cfg, k, diagnostics=True):
+    """The actor half of a learner step: the method's loss and optimiser step, then the EMA of the weights."""
+    method = METHODS[agent.method]
+    lam = lambda_schedule(k, cfg.lambda_max, cfg.n_warmup) if method["critic"] else 0.0
+    agent.opt_actor.zero_grad(set_to_none=True)
+    metrics = method["actor"](agent, agent.actor_fwd or agent.actor, batch, cfg, k, lam, diagnostics)
     ema_step(agent, cfg)
     return metrics
 
@@ -175,7 +212,7 @@ def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True):
     train_phase adds the phase and its step."""
     metrics = actor_step(agent, batch, cfg, k, diagnostics) if actor else {}
     # ---- critics: Eqs. (vloss), (qloss); BC has no critic
-    if agent.method != "bc":
+    if METHODS[agent.method]["critic"]:
         agent.head.train()                  # --critic-dropout acts in these two losses only (iql.py)
         lv, lq = (agent.critic_fwd or agent.critic_obj)(batch["s"], batch["a"], batch["r"], batch["s_next"],
                                                         batch["done"])
@@ -239,7 +276,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
         prm.requires_grad_(not (online and cfg.freeze_state_embed_online))
     agent.actor_fwd, agent.critic_fwd = distributed.wrap(agent.actor), distributed.wrap(agent.critic_obj)
     nb = cfg.batch_size // WORLD.size                                             # this rank's part of the batch
-    diagnose = cfg.env == "toy" and agent.method in ("flowdpg", "bptt", "adjoint") and WORLD.rank == 0
+    diagnose = cfg.env == "toy" and METHODS[agent.method]["dpg"] and WORLD.rank == 0
     curve = online and cfg.eval_every > 0 and WORLD.rank == 0        # the learning curve (--eval-every)
     due_after = lambda n: (n // cfg.eval_every + 1) * cfg.eval_every  # the next point's D_on size
     next_curve = due_after(ph.n_kept) if curve else 0
@@ -277,7 +314,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             if diagnose and k % cfg.diag_every == 0:
                 metrics["diag/cos_flowdpg_bptt"] = toy_diagnostic(ph, agent, batch, cfg, k)
             if log_step:
-                if online and ph.on_buf is not None and agent.method in ("bc", "flowdpg"):
+                if online and ph.on_buf is not None and METHODS[agent.method]["actor"] is flow_actor:
                     metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
                 if online:                                      # the data count and the update-to-data ratio
                     metrics.update({"online/episodes": ph.n_kept, "online/chunks": ph.n_chunks,
@@ -304,7 +341,7 @@ def run_one(cfg):
     """Data -> SARM -> methods (offline, online) -> evaluation table.  Returns {row name: eval results}."""
     cfg = dataclasses.replace(cfg, device=distributed.init(cfg.device))     # torchrun: join the ranks
     methods = method_list(cfg.method)
-    if WORLD.size > 1 and (cfg.batch_size % WORLD.size or set(methods) & set(baselines.METHODS)):
+    if WORLD.size > 1 and (cfg.batch_size % WORLD.size or set(methods) & set(baselines.BASELINES)):
         raise ValueError(f"under torchrun the batch size must divide by the {WORLD.size} ranks (got {cfg.batch_size}) "
                          f"and the methods must be flow methods (bc, flowdpg, bptt, adjoint): the baselines step "
                          f"their own optimisers and are not data-parallel")
@@ -369,7 +406,7 @@ def run_one(cfg):
                 torch.manual_seed(cfg.seed * 1000 + WORLD.rank)  # the same initial weights, each rank its own noise
             agent, done_before = train_phase(agent, phase, cfg, cfg.n_off, off_buf, run, logger)
             agents[method] = copy.deepcopy(agent)
-            row = NAMES[method] if method == "bc" else f"{NAMES[method]} (offline)"
+            row = f"{NAMES[method]} (offline)" if METHODS[method]["online"] else NAMES[method]
         if WORLD.rank:                                  # rank 0 alone evaluates and reports
             continue
         # 5. evaluation (--resume --no-plots: a phase that had finished reports the evaluation saved with its
