@@ -1,22 +1,24 @@
-"""Velocity field v_theta(x_t, t, s): a Diffusion Transformer over the H-step action chunk (Sec. 3, App. B.1).
+"""Velocity field v_theta(x_t, t, s): a Diffusion Transformer over the H-step action chunk
+(Sec. 3, App. B.1).
 
-Flow-time convention (docs/conventions.md): NOISE AT t = 0.  x0 ~ N(0, I) at t = 0, data x1 at t = 1,
-x_t = (1 - t) x0 + t x1, target velocity u_t = x1 - x0.  Several public codebases (and some diffusion
-papers) put noise at t = 1; we do not.
+Flow-time convention (docs/conventions.md): NOISE AT t = 0.  x0 ~ N(0, I) at t = 0, data x1 at
+t = 1, x_t = (1 - t) x0 + t x1, target velocity u_t = x1 - x0.  Several public codebases (and some
+diffusion papers) put noise at t = 1; we do not.
 
 Shapes: x_t (B, H, A) normalised actions, one token per chunk step; t (B,) in [0, 1]; s (B, S) state
 embedding; output (B, H, A).
 
-Architecture, after DiT (Peebles & Xie, models.py): sinusoidal TimestepEmbedder -> MLP, the state embedding
-through an MLP, summed into the conditioning vector c; DiTBlocks with adaLN-Zero (shift, scale and gate for
-attention and for the MLP, regressed from c and zero-initialised so every block starts as the identity);
-a FinalLayer whose output projection is zero-initialised, so a fresh network outputs v = 0 exactly.
+Architecture, after DiT (Peebles & Xie, models.py): sinusoidal TimestepEmbedder -> MLP, the state
+embedding through an MLP, summed into the conditioning vector c; DiTBlocks with adaLN-Zero (shift,
+scale and gate for attention and for the MLP, regressed from c and zero-initialised so every block
+starts as the identity); a FinalLayer whose output projection is zero-initialised, so a fresh
+network outputs v = 0 exactly.
 
-Inference is a pure ODE solve, no critic: ``sample_actions`` integrates t from 0 to 1 with T Euler steps,
-x_{i+1} = x_i + (1/T) v_theta(x_i, t_i, s), t_i = i / T.
+Inference is a pure ODE solve, no critic: ``sample_actions`` integrates t from 0 to 1 with T Euler
+steps, x_{i+1} = x_i + (1/T) v_theta(x_i, t_i, s), t_i = i / T.
 
-Sizes: ``DiTConfig()`` is the paper's (Table hyperparams: 14 layers, 16 heads, dim 1024); train.py's toy
-preset and the tests use tiny ones.
+Sizes: ``DiTConfig()`` is the paper's (Table hyperparams: 14 layers, 16 heads, dim 1024); train.py's
+toy preset and the tests use tiny ones.
 """
 import math
 from dataclasses import dataclass
@@ -41,7 +43,8 @@ class DiTConfig:
             if getattr(self, k) <= 0:
                 raise ValueError(f"DiTConfig.{k} must be positive, got {getattr(self, k)}")
         if self.dim % self.heads:
-            raise ValueError(f"DiTConfig.dim ({self.dim}) must be divisible by heads ({self.heads})")
+            raise ValueError(f"DiTConfig.dim ({self.dim}) must be divisible by heads "
+                             f"({self.heads})")
 
 
 def modulate(x, shift, scale):
@@ -49,7 +52,8 @@ def modulate(x, shift, scale):
 
 
 class TimestepEmbedder(nn.Module):
-    """t in [0, 1] -> sinusoidal features (frequency 1 .. 1e4, t scaled by 1000 as in DiT) -> MLP."""
+    """t in [0, 1] -> sinusoidal features (frequency 1 .. 1e4, t scaled by 1000 as in DiT) ->
+    MLP."""
 
     def __init__(self, dim, freq_dim=256):
         super().__init__()
@@ -58,13 +62,15 @@ class TimestepEmbedder(nn.Module):
 
     def forward(self, t):
         half = self.freq_dim // 2
-        freqs = torch.exp(-math.log(10_000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / half)
+        freqs = torch.exp(-math.log(10_000.0) * torch.arange(half, device=t.device, dtype=t.dtype)
+                          / half)
         args = 1000.0 * t[:, None] * freqs[None]
         return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
 
 
 class DiTBlock(nn.Module):
-    """Self-attention + MLP, each wrapped in adaLN-Zero: x += gate * f(modulate(LN(x), shift, scale))."""
+    """Self-attention + MLP, each wrapped in adaLN-Zero:
+    x += gate * f(modulate(LN(x), shift, scale))."""
 
     def __init__(self, dim, heads, mlp_ratio):
         super().__init__()
@@ -74,9 +80,11 @@ class DiTBlock(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"),
+                                 nn.Linear(hidden, dim))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
-        nn.init.zeros_(self.adaLN_modulation[-1].weight)     # adaLN-Zero: the block starts as the identity
+        # adaLN-Zero: the block starts as the identity
+        nn.init.zeros_(self.adaLN_modulation[-1].weight)
         nn.init.zeros_(self.adaLN_modulation[-1].bias)
 
     def attention(self, x):
@@ -115,16 +123,19 @@ class VelocityField(nn.Module):
         self.x_embed = nn.Linear(cfg.action_dim, cfg.dim)
         self.pos_embed = nn.Parameter(0.02 * torch.randn(1, cfg.horizon, cfg.dim))
         self.t_embed = TimestepEmbedder(cfg.dim)
-        self.s_embed = nn.Sequential(nn.Linear(cfg.state_dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim))
-        self.blocks = nn.ModuleList(DiTBlock(cfg.dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.s_embed = nn.Sequential(nn.Linear(cfg.state_dim, cfg.dim), nn.SiLU(),
+                                     nn.Linear(cfg.dim, cfg.dim))
+        self.blocks = nn.ModuleList(DiTBlock(cfg.dim, cfg.heads, cfg.mlp_ratio)
+                                    for _ in range(cfg.depth))
         self.final = FinalLayer(cfg.dim, cfg.action_dim)
 
     def forward(self, x_t, t, s):
         B = x_t.shape[0]
         if (tuple(x_t.shape[1:]) != (self.cfg.horizon, self.cfg.action_dim) or t.shape != (B,)
                 or s.shape != (B, self.cfg.state_dim)):
-            raise ValueError(f"v_theta expects x_t (B, {self.cfg.horizon}, {self.cfg.action_dim}), t (B,), "
-                             f"s (B, {self.cfg.state_dim}); got {tuple(x_t.shape)}, {tuple(t.shape)}, {tuple(s.shape)}")
+            raise ValueError(f"v_theta expects x_t (B, {self.cfg.horizon}, {self.cfg.action_dim}), "
+                             f"t (B,), s (B, {self.cfg.state_dim}); got {tuple(x_t.shape)}, "
+                             f"{tuple(t.shape)}, {tuple(s.shape)}")
         c = self.t_embed(t) + self.s_embed(s)
         x = self.x_embed(x_t) + self.pos_embed
         for block in self.blocks:
@@ -134,11 +145,13 @@ class VelocityField(nn.Module):
 
 def sample_noise(s, cfg: DiTConfig, generator=None):
     """x0 ~ N(0, I), shape (B, H, A); pass a torch.Generator for a deterministic draw."""
-    return torch.randn(s.shape[0], cfg.horizon, cfg.action_dim, generator=generator, device=s.device, dtype=s.dtype)
+    return torch.randn(s.shape[0], cfg.horizon, cfg.action_dim, generator=generator,
+                       device=s.device, dtype=s.dtype)
 
 
 def euler_integrate(v, s, x0, T):
-    """x_{i+1} = x_i + (1/T) v(x_i, i/T, s), i = 0..T-1 (keeps the autograd graph if one is being recorded)."""
+    """x_{i+1} = x_i + (1/T) v(x_i, i/T, s), i = 0..T-1 (keeps the autograd graph if one is being
+    recorded)."""
     x = x0
     for i in range(T):
         t = torch.full((x0.shape[0],), i / T, device=x0.device, dtype=x0.dtype)

@@ -1,13 +1,17 @@
-"""Evaluate what train.py saved: a policy again (other episodes, a disturbance, x0 = 0), Table q2_disturbance of
-a finished AirPods run, and the mean +- std tables of runs made separately (one per seed, or one method per
-folder).  Nothing here trains; inference is the policy's ODE solve alone.
+"""Evaluate what train.py saved: a policy again (other episodes, a disturbance, x0 = 0),
+Table q2_disturbance of a finished AirPods run, and the mean +- std tables of runs made separately
+(one per seed, or one method per folder).  Nothing here trains; inference is the policy's
+ODE solve alone.
 
-    python evaluate.py policy runs/toy-all-s0/policy_flowdpg_online.pt             # 50 episodes, as trained
+    python evaluate.py policy runs/toy-all-s0/policy_flowdpg_online.pt     # 50 episodes, as trained
     python evaluate.py policy RUN/policy_flowdpg_online.pt --episodes 20 --x0-zero
-    python evaluate.py policy RUN/policy_flowdpg_online.pt --disturbance regrasp   # AirPods: one family
-    python evaluate.py disturbances runs/airpods-all-s0      # Table q2_disturbance for every saved policy
-    python evaluate.py summarize runs/airpods-all            # mean +- std of runs/airpods-all/s<seed>/
-    python evaluate.py summarize runs/bc-s0,runs/fd-s0 runs/bc-s1,runs/fd-s1 --out runs/summary   # RUN,RUN per seed
+    python evaluate.py policy RUN/policy_flowdpg_online.pt --disturbance regrasp
+                                                                           # AirPods: one family
+    python evaluate.py disturbances runs/airpods-all-s0
+                                                       # Table q2_disturbance for every saved policy
+    python evaluate.py summarize runs/airpods-all      # mean +- std of runs/airpods-all/s<seed>/
+    python evaluate.py summarize runs/bc-s0,runs/fd-s0 runs/bc-s1,runs/fd-s1 --out runs/summary
+                                                                           # RUN,RUN per seed
 """
 import argparse
 import os
@@ -19,22 +23,31 @@ from train import run_cli
 
 
 def parse_args(argv=None):
-    p = one_line_parser("evaluate.py", "Evaluate saved policies and summarize finished runs (no training)")
+    p = one_line_parser("evaluate.py",
+                        "Evaluate saved policies and summarize finished runs (no training)")
     sub = p.add_subparsers(dest="what", required=True)
-    pol = sub.add_parser("policy", help="evaluate one saved policy_<phase>.pt; writes eval_<phase>.* beside it")
+    pol = sub.add_parser("policy", help="evaluate one saved policy_<phase>.pt; writes "
+                         "eval_<phase>.* beside it")
     pol.add_argument("path", metavar="POLICY")
-    pol.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's eval_episodes)")
+    pol.add_argument("--episodes", type=int, default=None,
+                     help="episodes (default: the run's eval_episodes)")
     pol.add_argument("--seed", type=int, default=0, help="seed of the episodes and the x0 draws")
-    pol.add_argument("--disturbance", default=None, help="AirPods: one disturbance family (airpods_env.DISTURBANCES)")
+    pol.add_argument("--disturbance", default=None,
+                     help="AirPods: one disturbance family (airpods_env.DISTURBANCES)")
     pol.add_argument("--x0-zero", action=argparse.BooleanOptionalAction, default=None,
-                     help="start every ODE solve at x0 = 0 / draw x0 ~ N(0, I) (default: as the run did)")
-    dis = sub.add_parser("disturbances", help="Table q2_disturbance for every policy a finished AirPods run saved")
+                     help="start every ODE solve at x0 = 0 / draw x0 ~ N(0, I) "
+                     "(default: as the run did)")
+    dis = sub.add_parser("disturbances",
+                         help="Table q2_disturbance for every policy a finished AirPods run saved")
     dis.add_argument("run", metavar="RUN")
-    dis.add_argument("--trials", type=int, default=None, help="trials per family (default: the run's)")
+    dis.add_argument("--trials", type=int, default=None,
+                     help="trials per family (default: the run's)")
     summ = sub.add_parser("summarize", help="mean +- std table of finished runs")
     summ.add_argument("runs", nargs="+", metavar="DIR",
-                      help="a folder of runs s<seed>/, or one RUN[,RUN ...] per seed (one method per folder)")
-    summ.add_argument("--out", default=os.path.join("runs", "summary"), help="where RUN,RUN tables are written")
+                      help="a folder of runs s<seed>/, or one RUN[,RUN ...] per seed "
+                      "(one method per folder)")
+    summ.add_argument("--out", default=os.path.join("runs", "summary"),
+                      help="where RUN,RUN tables are written")
     for sp in (pol, dis, summ):
         sp.error = p.error
     args = p.parse_args(argv)
@@ -55,7 +68,8 @@ def main(argv=None):
     if args.what == "disturbances":
         return disturbance_table_of_run(args.run, args.trials)
     one = args.runs[0]
-    if len(args.runs) == 1 and "," not in one and not os.path.exists(os.path.join(one, "results.json")):
+    if (len(args.runs) == 1 and "," not in one
+            and not os.path.exists(os.path.join(one, "results.json"))):
         return summarize_dir(one)
     return summarize_runs(args.runs, args.out)
 

@@ -1,22 +1,29 @@
 """Twin-critic IQL value estimation (Sec. 3.1): Q_phi1, Q_phi2, EMA targets Q_phibar_i, and V_psi.
 
-    Eq. (vloss)  L_V(psi)   = E_D[ rho_tau( min_i Q_phibar_i(s, a) - V_psi(s) ) ],  rho_tau(u) = |tau - 1[u < 0]| u^2
-    Eq. (qloss)  y_Q        = r_t + gamma^H (1 - done) V_psi(s_{t+H})      (chunk-level bootstrap, terminal masked)
+    Eq. (vloss)  L_V(psi)   = E_D[ rho_tau( min_i Q_phibar_i(s, a) - V_psi(s) ) ],
+                 rho_tau(u) = |tau - 1[u < 0]| u^2
+    Eq. (qloss)  y_Q        = r_t + gamma^H (1 - done) V_psi(s_{t+H})
+                              (chunk-level bootstrap, terminal masked)
                  L_Q(phi_i) = E_D[ (Q_phi_i(s_t, a_t) - y_Q)^2 ]
     EMA          phibar_i  <- (1 - rho) phibar_i + rho phi_i   with rate rho = 0.005.
-                 (Algorithm alg:main writes rho phibar + (1 - rho) phi; with the table's rho = 0.005 that would make
-                 the target a near-copy, so we read rho as the rate, as the table's "EMA rate" says.)
+                 (Algorithm alg:main writes rho phibar + (1 - rho) phi; with the table's rho = 0.005
+                 that would make the target a near-copy, so we read rho as the rate, as the table's
+                 "EMA rate" says.)
 
 Shapes: s (B, S); the critics take s and the flattened chunk (B, H * A); r, done (B,).
-Defaults follow the paper's table: tau 0.7, gamma 0.99, rho 0.005, MLPs of 3 hidden layers of width 512.
-layer_norm (off by default, not in the paper) puts a LayerNorm in each hidden layer of V and both critics.
-dropout (0 by default, not in the paper; with layer_norm it is DroQ's critic, Hiraoka et al. 2022) puts a Dropout
-after each hidden Linear of both critics and their targets.  It acts only while the head is in train mode, which
-train.update sets for the critic's own losses (Eqs. vloss, qloss) alone: the actor's gradient, the baselines'
-weights, the plots and the checks read the head in eval mode, the deterministic critic.
-action_noise (0 by default, not in the paper) adds N(0, action_noise^2) to the chunk that Eq. (qloss) regresses
-Q_phi_i(s, a) at (normalised action units; V's chunk in Eq. vloss stays clean): a smoothing of Q over actions, so
-that grad_a Q follows how the return changes between nearby chunks rather than the fit at each data point.
+Defaults follow the paper's table: tau 0.7, gamma 0.99, rho 0.005, MLPs of 3 hidden layers of
+width 512.
+layer_norm (off by default, not in the paper) puts a LayerNorm in each hidden layer of V and both
+critics.
+dropout (0 by default, not in the paper; with layer_norm it is DroQ's critic, Hiraoka et al. 2022)
+puts a Dropout after each hidden Linear of both critics and their targets.  It acts only while the
+head is in train mode, which train.update sets for the critic's own losses (Eqs. vloss, qloss)
+alone: the actor's gradient, the baselines' weights, the plots and the checks read the head in eval
+mode, the deterministic critic.
+action_noise (0 by default, not in the paper) adds N(0, action_noise^2) to the chunk that
+Eq. (qloss) regresses Q_phi_i(s, a) at (normalised action units; V's chunk in Eq. vloss stays
+clean): a smoothing of Q over actions, so that grad_a Q follows how the return changes between
+nearby chunks rather than the fit at each data point.
 """
 import copy
 from dataclasses import dataclass
@@ -32,9 +39,12 @@ class IQLConfig:
     rho: float = 0.005      # EMA rate of the target critics
     hidden: int = 512       # MLP width
     layers: int = 3         # MLP hidden layers
-    layer_norm: bool = False  # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm)
-    dropout: float = 0.0      # Dropout after each hidden Linear of the critics (not in the paper; --critic-dropout)
-    action_noise: float = 0.0  # std of the noise on Eq. (qloss)'s chunk (not in the paper; --critic-action-noise)
+    # LayerNorm after each hidden Linear (not in the paper; --critic-layer-norm)
+    layer_norm: bool = False
+    # Dropout after each hidden Linear of the critics (not in the paper; --critic-dropout)
+    dropout: float = 0.0
+    # std of the noise on Eq. (qloss)'s chunk (not in the paper; --critic-action-noise)
+    action_noise: float = 0.0
 
 
 def mlp(inp, hidden, layers, out=1, layer_norm=False, dropout=0.0):
@@ -54,8 +64,10 @@ class ValueHead(nn.Module):
         super().__init__()
         self.state_dim, self.chunk_dim = state_dim, chunk_dim
         self.v = mlp(state_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm)
-        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm, dropout=cfg.dropout)
-        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm, dropout=cfg.dropout)
+        self.q1 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm,
+                      dropout=cfg.dropout)
+        self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm,
+                      dropout=cfg.dropout)
         self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in [*self.q1_target.parameters(), *self.q2_target.parameters()]:
             p.requires_grad_(False)
@@ -63,8 +75,9 @@ class ValueHead(nn.Module):
     def _sa(self, s, a):
         a = a.flatten(1)
         if s.dim() != 2 or a.shape != (s.shape[0], self.chunk_dim) or s.shape[1] != self.state_dim:
-            raise ValueError(f"critic expects s (B, {self.state_dim}) and a chunk of {self.chunk_dim} numbers per "
-                             f"sample, got s {tuple(s.shape)} and a {tuple(a.shape)}")
+            raise ValueError(f"critic expects s (B, {self.state_dim}) and a chunk of "
+                             f"{self.chunk_dim} numbers per sample, got s {tuple(s.shape)} "
+                             f"and a {tuple(a.shape)}")
         return torch.cat([s, a], dim=-1)
 
     def q_both(self, s, a, target=False):
@@ -88,7 +101,8 @@ def expectile_loss(diff, tau):
 
 
 def value_loss(head: ValueHead, s, a, tau):
-    """Eq. (vloss): expectile regression of V_psi(s) on min_i Q_target_i(s, a) at dataset actions."""
+    """Eq. (vloss): expectile regression of V_psi(s) on min_i Q_target_i(s, a) at dataset
+    actions."""
     with torch.no_grad():
         q = head.q_min(s, a, target=True)
     return expectile_loss(q - head.value(s), tau)
@@ -101,10 +115,12 @@ def bootstrap_target(head: ValueHead, r, s_next, done, gamma, horizon):
 
 
 def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon, action_noise=0.0):
-    """Eq. (qloss) summed over both critics; action_noise > 0 regresses Q at a + N(0, action_noise^2)."""
+    """Eq. (qloss) summed over both critics; action_noise > 0 regresses Q at
+    a + N(0, action_noise^2)."""
     if r.shape != (s.shape[0],) or done.shape != r.shape or s_next.shape != s.shape:
-        raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; got r "
-                         f"{tuple(r.shape)}, done {tuple(done.shape)}, s_next {tuple(s_next.shape)}")
+        raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; "
+                         f"got r {tuple(r.shape)}, done {tuple(done.shape)}, "
+                         f"s_next {tuple(s_next.shape)}")
     y = bootstrap_target(head, r, s_next, done, gamma, horizon)
     if action_noise > 0:
         a = a + action_noise * torch.randn_like(a)
@@ -113,17 +129,20 @@ def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon, action_n
 
 
 class CriticObjective(nn.Module):
-    """Eqs. (vloss) + (qloss) as one module call, (L_V, L_Q) = objective(s, a, r, s_next, done).  The value head
-    is reached through methods (q_both, value), not forward, so this is what DistributedDataParallel wraps
-    under torchrun (distributed.py); in one process it is the same two function calls."""
+    """Eqs. (vloss) + (qloss) as one module call, (L_V, L_Q) = objective(s, a, r, s_next, done).
+    The value head is reached through methods (q_both, value), not forward, so this is what
+    DistributedDataParallel wraps under torchrun (distributed.py); in one process it is the same two
+    function calls."""
 
     def __init__(self, head: ValueHead, tau, gamma, horizon, action_noise=0.0):
         super().__init__()
-        self.head, self.tau, self.gamma, self.horizon, self.action_noise = head, tau, gamma, horizon, action_noise
+        self.head, self.tau, self.gamma, self.horizon, self.action_noise = (
+            head, tau, gamma, horizon, action_noise)
 
     def forward(self, s, a, r, s_next, done):
         return (value_loss(self.head, s, a, self.tau),
-                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon, self.action_noise))
+                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon,
+                            self.action_noise))
 
 
 @torch.no_grad()

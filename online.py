@@ -1,6 +1,7 @@
-"""The online phase's data (Algorithm alg:main, lines 15-19): the rollout workers, D_on's collection, the
-episode budget (--online-episodes), the learning curve (--eval-every), the deployed policy's syncs, and L_BC on
-D_on.  train.train_phase calls these with its Phase; the loop itself, and the update, stay in train.py.
+"""The online phase's data (Algorithm alg:main, lines 15-19): the rollout workers, D_on's
+collection, the episode budget (--online-episodes), the learning curve (--eval-every), the deployed
+policy's syncs, and L_BC on D_on.  train.train_phase calls these with its Phase; the loop itself,
+and the update, stay in train.py.
 """
 import copy
 import random
@@ -18,51 +19,57 @@ from rollouts import RolloutWorker, evaluate, make_policy, rollout
 
 
 def start_workers(ph, agent, cfg, norm):
-    """Online, with --async-rollouts: the rollout workers (rank 0 holds them), each its own seed stream."""
+    """Online, with --async-rollouts: the rollout workers (rank 0 holds them), each its own seed
+    stream."""
     use_worker = cfg.async_rollouts and not agent.extra and agent.method != "recap"
     if cfg.async_rollouts and not use_worker:
-        print(f"[{ph.name}] in-process rollouts: the rollout worker runs the flow methods' policies only")
+        print(f"[{ph.name}] in-process rollouts: the rollout worker runs the flow methods' "
+              "policies only")
     if use_worker and WORLD.rank == 0:
-        ph.workers = [RolloutWorker(cfg, norm, ph.deployed, seed_stream(cfg.seed, "online_episodes",
-                                                                        ph.n_episodes + 50_000_000 * i))
+        ph.workers = [RolloutWorker(cfg, norm, ph.deployed,
+                                    seed_stream(cfg.seed, "online_episodes",
+                                                ph.n_episodes + 50_000_000 * i))
                       for i in range(cfg.rollout_workers)]
 
 
 def collect_rollouts(ph, agent, k, cfg, spec, norm, sarm, need=None):
-    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or need, waits for
-    one), or in process every rollout_every steps (need given, under an episode budget: exactly when need is
-    True).  Rank 0's episodes go to every rank: one D_on.  Under --online-episodes D_on takes no episode past
-    the budget."""
+    """D_on <- D_on + episodes of the deployed policy: the workers' (polled; the first call, or
+    need, waits for one), or in process every rollout_every steps (need given, under an episode
+    budget: exactly when need is True).  Rank 0's episodes go to every rank: one D_on.  Under
+    --online-episodes D_on takes no episode past the budget."""
     episodes = []
     due = (ph.on_buf is None or (k - 1) % cfg.rollout_every == 0) if need is None else need
     if ph.workers:
-        episodes = [e for i, w in enumerate(ph.workers) for e in w.poll(block=(ph.on_buf is None or bool(need))
-                                                                         and i == 0)]
+        episodes = [e for i, w in enumerate(ph.workers)
+                    for e in w.poll(block=(ph.on_buf is None or bool(need)) and i == 0)]
     elif WORLD.rank == 0 and due:
-        sampler = baselines.chunk_sampler(agent.method, ph.deployed, ph.deployed_extra, cfg, agent.bcfg)
+        sampler = baselines.chunk_sampler(agent.method, ph.deployed, ph.deployed_extra, cfg,
+                                          agent.bcfg)
         policy = make_policy(ph.deployed, norm, cfg, ph.pol_gen, sampler, explore=True)
-        seeds = [seed_stream(cfg.seed, "online_episodes", ph.n_episodes + i) for i in range(cfg.rollout_episodes)]
+        seeds = [seed_stream(cfg.seed, "online_episodes", ph.n_episodes + i)
+                 for i in range(cfg.rollout_episodes)]
         episodes = rollout(spec, policy, seeds)
     episodes = distributed.share(episodes)
     if episodes:
-        ph.n_episodes += len(episodes)                     # every episode drawn: the next env seeds follow on
-        stable = [e for e in episodes if not e["unstable"]]     # add_episodes reports and drops the others
+        ph.n_episodes += len(episodes)          # every episode drawn: the next env seeds follow on
+        # add_episodes reports and drops the others
+        stable = [e for e in episodes if not e["unstable"]]
         room = cfg.online_episodes - ph.n_kept if cfg.online_episodes else len(stable)
-        if len(stable) > room:                             # the budget is met: nothing past it
+        if len(stable) > room:                  # the budget is met: nothing past it
             episodes = stable = stable[:room]
         ph.n_kept += len(stable)
         ph.n_chunks += sum(len(e["plan_starts"]) for e in stable)
-        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg),
-                                                  norm, cfg.oracle_reward, cfg.device, ph.name,
-                                                  cfg.online_execute == 0)
+        ph.on_buf, ph.d_on_metrics = add_episodes(ph.on_buf, episodes, cfg.horizon, spec, sarm,
+                                                  sarm_rcfg(cfg), norm, cfg.oracle_reward,
+                                                  cfg.device, ph.name, cfg.online_execute == 0)
 
 
 def budget_steps(ph, agent, cfg, spec, norm, sarm):
     """The online phase's steps under an episode budget (--online-episodes N): step k runs once
-    updates_per_chunk x (executed chunks in D_on) >= k, collecting (or waiting for the worker) whenever no update
-    is owed, until D_on holds N episodes and every update they are owed is done.  So the number of updates per
-    collected chunk is fixed, whatever the speeds of the learner and the worker.  ph.n_steps, 0 while unknown,
-    becomes the last step once D_on is full."""
+    updates_per_chunk x (executed chunks in D_on) >= k, collecting (or waiting for the worker)
+    whenever no update is owed, until D_on holds N episodes and every update they are owed is done.
+    So the number of updates per collected chunk is fixed, whatever the speeds of the learner and
+    the worker.  ph.n_steps, 0 while unknown, becomes the last step once D_on is full."""
     k = ph.k0
     while True:
         owed = int(cfg.updates_per_chunk * ph.n_chunks)
@@ -81,9 +88,10 @@ def budget_steps(ph, agent, cfg, spec, norm, sarm):
 
 
 def curve_point(ph, agent, cfg, spec, norm, logger, k):
-    """One point of the online learning curve: the policy as it would be deployed now (its EMA weights where
-    there is one, the deployment's x0 rule) on the curve's own episodes (rollouts.EVAL_SEED_BASE).  The
-    training's random streams are saved and restored around it, so the curve changes nothing it measures."""
+    """One point of the online learning curve: the policy as it would be deployed now (its EMA
+    weights where there is one, the deployment's x0 rule) on the curve's own episodes
+    (rollouts.EVAL_SEED_BASE).  The training's random streams are saved and restored around it, so
+    the curve changes nothing it measures."""
     streams = (torch.random.get_rng_state(), np.random.get_state(), random.getstate())
     pol = copy.deepcopy(agent.policy).eval()
     policy = make_policy(pol, norm, cfg, torch.Generator().manual_seed(cfg.seed),
@@ -93,7 +101,8 @@ def curve_point(ph, agent, cfg, spec, norm, logger, k):
     torch.random.set_rng_state(streams[0])
     np.random.set_state(streams[1])
     random.setstate(streams[2])
-    logger.log(ph.name, k, {"curve/episodes": ph.n_kept, "curve/success": res["success"], "curve/avg": res["avg"]})
+    logger.log(ph.name, k, {"curve/episodes": ph.n_kept, "curve/success": res["success"],
+                            "curve/avg": res["avg"]})
     print(f"[{ph.name}] learning curve: {ph.n_kept} online episodes, success {res['success']:.0%} "
           f"(Avg {res['avg']:.0%}, {cfg.curve_episodes} episodes)", flush=True)
 
@@ -107,8 +116,9 @@ def sync_deployed(ph, agent):
 
 
 def d_on_bc(ph, agent, cfg, k, n):
-    """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it collects?), with its
-    own draws (the "diagnostic" stream), so that the training's batches and noise are untouched."""
+    """L_BC of the actor on n chunks of D_on (logged online: does the policy fit the data it
+    collects?), with its own draws (the "diagnostic" stream), so that the training's batches and
+    noise are untouched."""
     g = torch.Generator().manual_seed(seed_stream(cfg.seed, "diagnostic", k))
     b = sample(ph.on_buf, n, g)
     x0 = torch.randn(b["a"].shape, generator=g).to(b["a"].device)

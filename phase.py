@@ -1,5 +1,5 @@
-"""A training phase's state (train.train_phase): what it carries from step to step, and its checkpoint, made
-fresh, resumed (--resume: every random stream, D_on, the deployed policy) or saved.
+"""A training phase's state (train.train_phase): what it carries from step to step, and its
+checkpoint, made fresh, resumed (--resume: every random stream, D_on, the deployed policy) or saved.
 """
 import copy
 import os
@@ -44,29 +44,33 @@ def start_phase(agent, name, cfg, n_steps, run, logger, deployed):
     """A phase's state: fresh, or (--resume) as its checkpoint left it."""
     online = deployed is not None
     ph = Phase(name, n_steps, os.path.join(run, f"ckpt_{name}.pt"),
-               torch.Generator().manual_seed(seed_stream(cfg.seed, "batches_online" if online else "batches_offline",
-                                                         1_000_003 * WORLD.rank)),
+               torch.Generator().manual_seed(
+                   seed_stream(cfg.seed, "batches_online" if online else "batches_offline",
+                               1_000_003 * WORLD.rank)),
                torch.Generator().manual_seed(seed_stream(cfg.seed, "rollout_x0")),
                deployed, copy.deepcopy(agent.extra) if online else None)
     if cfg.resume and os.path.exists(ph.path):
         resume_phase(ph, agent)
         if ph.done:
             return ph
-    if cfg.resume:              # lines logged after the checkpoint (all of them where there was none) go again
+    # lines logged after the checkpoint (all of them where there was none) go again
+    if cfg.resume:
         logger.truncate(name, ph.k0 if ph.k0 else -1)
     return ph
 
 
 def resume_phase(ph, agent):
     st = load_ckpt(ph.path, agent)
-    ph.k0, ph.on_buf, ph.n_episodes, ph.done = st["step"], st.get("on_buf"), st.get("n_eps", 0), bool(st.get("done"))
+    ph.k0, ph.on_buf, ph.n_episodes, ph.done = (st["step"], st.get("on_buf"), st.get("n_eps", 0),
+                                                bool(st.get("done")))
     ph.n_kept, ph.n_chunks = st.get("n_kept", ph.n_episodes), st.get("n_chunks", 0)
-    if ph.on_buf is not None and "ep_success" not in ph.on_buf:      # a checkpoint older than the field
+    if ph.on_buf is not None and "ep_success" not in ph.on_buf:  # a checkpoint older than the field
         ph.on_buf["ep_success"] = torch.zeros_like(ph.on_buf["r"])
-    ranks = st.get("rank_states", [st])                              # one per torchrun rank (distributed.py)
+    # one per torchrun rank (distributed.py)
+    ranks = st.get("rank_states", [st])
     if len(ranks) != WORLD.size:
-        raise ValueError(f"{ph.path} was written by {len(ranks)} rank(s); resume it with the same number "
-                         f"(torchrun --nproc_per_node {len(ranks)}), not {WORLD.size}")
+        raise ValueError(f"{ph.path} was written by {len(ranks)} rank(s); resume it with the same "
+                         f"number (torchrun --nproc_per_node {len(ranks)}), not {WORLD.size}")
     ph.gen.set_state(ranks[WORLD.rank]["gen"])
     ph.pol_gen.set_state(ranks[WORLD.rank]["pol_gen"])
     set_rng_state(ranks[WORLD.rank]["rng"])
@@ -77,13 +81,17 @@ def resume_phase(ph, agent):
 
 
 def save_phase(ph, agent, k):
-    """The phase's checkpoint at step k: the agent, every random stream, D_on and the deployed policy."""
+    """The phase's checkpoint at step k: the agent, every random stream, D_on and the deployed
+    policy."""
     state = {"gen": ph.gen.get_state(), "pol_gen": ph.pol_gen.get_state(), "on_buf": ph.on_buf,
-             "n_eps": ph.n_episodes, "n_kept": ph.n_kept, "n_chunks": ph.n_chunks, "done": k == ph.n_steps}
+             "n_eps": ph.n_episodes, "n_kept": ph.n_kept, "n_chunks": ph.n_chunks,
+             "done": k == ph.n_steps}
     if ph.online:
-        state.update(deployed=ph.deployed.state_dict(), deployed_extra=baselines.extra_state_dict(ph.deployed_extra))
-    if WORLD.size > 1:                                  # every rank's draws, for --resume under torchrun
-        state["rank_states"] = distributed.gather({"gen": ph.gen.get_state(), "pol_gen": ph.pol_gen.get_state(),
+        state.update(deployed=ph.deployed.state_dict(),
+                     deployed_extra=baselines.extra_state_dict(ph.deployed_extra))
+    if WORLD.size > 1:                             # every rank's draws, for --resume under torchrun
+        state["rank_states"] = distributed.gather({"gen": ph.gen.get_state(),
+                                                   "pol_gen": ph.pol_gen.get_state(),
                                                    "rng": rng_state()})
     if WORLD.rank == 0:
         save_ckpt(ph.path, agent, ph.name, k, state)

@@ -1,5 +1,5 @@
-"""Shared fixtures: toy demonstrations, a small velocity field trained on them (BC, 600 steps), and an AirPods
-env per test module."""
+"""Shared fixtures: toy demonstrations, a small velocity field trained on them (BC, 600 steps), and
+an AirPods env per test module."""
 import os
 import sys
 

@@ -1,5 +1,5 @@
-"""Tests for airpods_scripted.py (the scripted demonstrator, the evaluation protocol) and airpods_demos.py
-(dataset format). Run: pytest -q tests/test_airpods_demos.py"""
+"""Tests for airpods_scripted.py (the scripted demonstrator, the evaluation protocol) and
+airpods_demos.py (dataset format). Run: pytest -q tests/test_airpods_demos.py"""
 import os
 import sys
 
@@ -11,7 +11,7 @@ import airpods_demos as D  # noqa: E402
 import airpods_env as E  # noqa: E402
 import airpods_scripted as S  # noqa: E402
 
-pytestmark = pytest.mark.slow      # every test here runs the scripted demonstrator for whole episodes
+pytestmark = pytest.mark.slow  # every test here runs the scripted demonstrator for whole episodes
 
 
 # ---------------------------------------------------------------- scripted demonstrator
@@ -42,7 +42,8 @@ def test_dataset_roundtrip_and_validation(tmp_path):
     N = meta["n_steps"]
     assert data["obs"].shape == (N, E.OBS_DIM) and data["actions"].shape == (N, 10)
     assert data["episode_starts"].sum() == 2 and list(data["episode_seeds"]) == [5, 6]
-    assert data["meta"]["clearance_m"] == E.CLEARANCE and os.path.exists(str(tmp_path / "demos.json"))
+    assert (data["meta"]["clearance_m"] == E.CLEARANCE
+            and os.path.exists(str(tmp_path / "demos.json")))
     assert data["episode_success"].all() and data["terminals"].sum() == 2
     # replaying the stored actions from the stored seed reproduces the stored observations
     L0 = int(data["episode_lengths"][0])
@@ -69,8 +70,8 @@ def test_dataset_roundtrip_and_validation(tmp_path):
 
 
 def test_interrupted_generation_keeps_the_previous_file(tmp_path, monkeypatch):
-    """generate_dataset writes to a temporary file and renames it: a write that dies half-way leaves the
-    previous dataset readable and no temporary file behind."""
+    """generate_dataset writes to a temporary file and renames it: a write that dies half-way leaves
+    the previous dataset readable and no temporary file behind."""
     path = str(tmp_path / "demos.npz")
     D.generate_dataset(path, episodes=1, seed0=5, noise=S.DemoNoise.off(), verbose=False)
     before = D.load_dataset(path)["obs"]
@@ -87,7 +88,8 @@ def test_interrupted_generation_keeps_the_previous_file(tmp_path, monkeypatch):
 
 def test_easy_dataset_replays_on_its_own_task(tmp_path):
     path = str(tmp_path / "easy.npz")
-    D.generate_dataset(path, episodes=1, seed0=3, noise=S.DemoNoise.off(), verbose=False, task="easy")
+    D.generate_dataset(path, episodes=1, seed0=3, noise=S.DemoNoise.off(), verbose=False,
+                       task="easy")
     data = D.load_dataset(path)
     assert D.dataset_task(data) == E.TASKS["easy"]
     np.testing.assert_allclose(D.replay_episode(data, 0), data["obs"], atol=1e-5)
@@ -100,19 +102,20 @@ def test_demo_noise_scales_the_demonstrator_and_is_checked_on_load(tmp_path):
     assert (n3.action_std, n3.grasp_xy_std, n3.insert_xy_std, n3.insert_yaw_std) == \
         (k * d.action_std, k * d.grasp_xy_std, k * d.insert_xy_std, k * d.insert_yaw_std)
     assert n3.max_retries == d.max_retries and S.DemoNoise.scaled(1.0) == d
-    eps = data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", noise=k)       # generated, then loaded
+    eps = data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", noise=k)  # generated, then loaded
     assert os.path.exists(tmp_path / "airpods_demos_easy_n1_noise3.npz") and len(eps) == 1
     meta = D.load_dataset(str(tmp_path / "airpods_demos_easy_n1_noise3.npz"))["meta"]
     assert meta["noise"]["insert_xy_std"] == pytest.approx(k * d.insert_xy_std)
     os.rename(tmp_path / "airpods_demos_easy_n1_noise3.npz", tmp_path / "airpods_demos_easy_n1.npz")
-    with pytest.raises(ValueError, match="another demonstrator noise"):            # a file under the wrong name
+    # a file under the wrong name
+    with pytest.raises(ValueError, match="another demonstrator noise"):
         data.airpods_demo_episodes(1, 0, str(tmp_path), "easy")
 
 
 def test_disturbed_demonstrations_recover_replay_and_are_checked_on_load(tmp_path):
-    """--demo-disturbed: the extra episodes each run under one family in turn, the disturbance fires and the
-    demonstrator recovers (the stage goes back, then on to the end); a replay reproduces the disturbed episode
-    (without its family, it would not); a file of another count is refused."""
+    """--demo-disturbed: the extra episodes each run under one family in turn, the disturbance fires
+    and the demonstrator recovers (the stage goes back, then on to the end); a replay reproduces the
+    disturbed episode (without its family, it would not); a file of another count is refused."""
     import data
     eps = data.airpods_demo_episodes(1, 0, str(tmp_path), "easy", disturbed=2)
     path = str(tmp_path / "airpods_demos_easy_n1_dist2.npz")
@@ -120,7 +123,7 @@ def test_disturbed_demonstrations_recover_replay_and_are_checked_on_load(tmp_pat
     assert d["meta"]["episode_disturbances"] == [None, "regrasp", "reopen"] and len(eps) == 3
     assert d["meta"]["n_disturbance_fired"] == 2 and d["episode_success"].all()
     assert list(d["episode_seeds"]) == [0, 1, 2]
-    for e in (1, 2):                                              # stage undone by the disturbance, then redone
+    for e in (1, 2):  # stage undone by the disturbance, then redone
         assert np.any(np.diff(eps[e]["stage"]) < 0) and eps[e]["stage"][-1] == 8
     start, L = int(d["episode_lengths"][0]), int(d["episode_lengths"][2])
     stored = d["obs"][start + int(d["episode_lengths"][1]):][:L]
@@ -138,7 +141,8 @@ def test_disturbed_demonstrations_recover_replay_and_are_checked_on_load(tmp_pat
 
 
 def test_evaluate_policy_protocol():
-    r = S.evaluate_policy(S.scripted_policy(S.DemoNoise.off()), n_seeds=2, seed0=11, disturbance="reopen")
+    r = S.evaluate_policy(S.scripted_policy(S.DemoNoise.off()), n_seeds=2, seed0=11,
+                          disturbance="reopen")
     assert r["n"] == 2 and r["overall"] == 1.0 and r["disturbance_fired"] == 1.0
     np.testing.assert_array_equal(r["per_stage"], np.ones(8))
     # a policy that does nothing reaches no stage
@@ -150,7 +154,7 @@ def test_evaluate_policy_protocol():
 def test_draw_operator_follows_the_mix_and_rejects_a_bad_one():
     assert {S.draw_operator(s, (0, 0, 1)).name for s in range(20)} == {"worse"}
     names = [S.draw_operator(s).name for s in range(300)]
-    assert names == [S.draw_operator(s).name for s in range(300)]                  # a function of the seed
+    assert names == [S.draw_operator(s).name for s in range(300)]  # a function of the seed
     assert all(abs(names.count(n) / 300 - 1 / 3) < 0.1 for n in S.OPERATORS)
     for bad in ((1, 1), (1, -1, 1), (0, 0, 0)):
         with pytest.raises(ValueError, match="operator mix"):
@@ -158,10 +162,11 @@ def test_draw_operator_follows_the_mix_and_rejects_a_bad_one():
 
 
 def test_operators_differ_in_pace_hesitation_and_precision():
-    """On the same seeds the worse operator takes longer, hesitates and misaligns more than the better one;
-    the expert (operator None) is the noise-only demonstrator, action for action."""
+    """On the same seeds the worse operator takes longer, hesitates and misaligns more than the
+    better one; the expert (operator None) is the noise-only demonstrator, action for action."""
     env = E.AirPodsEnv(task="easy")
-    runs = {n: [S.run_demo(env, 4000 + s, operator=op) for s in range(3)] for n, op in S.OPERATORS.items()}
+    runs = {n: [S.run_demo(env, 4000 + s, operator=op) for s in range(3)]
+            for n, op in S.OPERATORS.items()}
     steps = {n: np.mean([r["steps"] for r in rs]) for n, rs in runs.items()}
     assert steps["better"] < steps["okay"] < steps["worse"], steps
     hes = {n: sum(r["attempts"].get("hesitations", 0) for r in rs) for n, rs in runs.items()}
@@ -174,8 +179,8 @@ def test_operators_differ_in_pace_hesitation_and_precision():
 
 
 def test_misaligned_insertions_are_backed_off_and_retried():
-    """An operator that always misaligns (by more than the clearance) fails its first insertion attempts and
-    retries them: more insertion attempts than successful ones."""
+    """An operator that always misaligns (by more than the clearance) fails its first insertion
+    attempts and retries them: more insertion attempts than successful ones."""
     env = E.AirPodsEnv(task="easy")
     op = S.Operator("always", misalign_p=1.0, misalign_m=0.012)
     r = S.run_demo(env, 4100, operator=op)
@@ -186,13 +191,14 @@ def test_misaligned_insertions_are_backed_off_and_retried():
 
 def test_mixed_dataset_names_its_operators_and_is_checked_on_load(tmp_path):
     import data
-    eps = data.airpods_demo_episodes(3, 0, str(tmp_path), "easy", demonstrators="mixed", mix=(1, 0, 1))
+    eps = data.airpods_demo_episodes(3, 0, str(tmp_path), "easy", demonstrators="mixed",
+                                     mix=(1, 0, 1))
     path = tmp_path / "airpods_demos_easy_n3_mixed_1-0-1.npz"
     meta = D.load_dataset(str(path))["meta"]
     assert meta["demonstrators"] == "mixed" and meta["operator_mix"] == [1, 0, 1]
-    assert [e["operator"] for e in eps] == meta["episode_operators"] == [S.draw_operator(s, (1, 0, 1)).name
-                                                                         for s in range(3)]
+    assert [e["operator"] for e in eps] == meta["episode_operators"] == [
+        S.draw_operator(s, (1, 0, 1)).name for s in range(3)]
     assert set(meta["episode_operators"]) <= {"better", "worse"}
-    os.rename(path, tmp_path / "airpods_demos_easy_n3.npz")                        # a file under the wrong name
+    os.rename(path, tmp_path / "airpods_demos_easy_n3.npz")  # a file under the wrong name
     with pytest.raises(ValueError, match="other demonstrators"):
         data.airpods_demo_episodes(3, 0, str(tmp_path), "easy")

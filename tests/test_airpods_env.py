@@ -1,4 +1,5 @@
-"""Tests for airpods_env.py (dual-arm AirPods assembly, paper Sec. 4). Run: pytest -q tests/test_airpods_env.py"""
+"""Tests for airpods_env.py (dual-arm AirPods assembly, paper Sec. 4).
+Run: pytest -q tests/test_airpods_env.py"""
 import os
 import sys
 
@@ -11,7 +12,8 @@ import airpods_scripted as S  # noqa: E402
 
 
 def _run_until(env, pred, noise=None, seed=0, max_steps=400):
-    """Roll the noise-off demonstrator from reset(seed) until pred(info) holds; returns the last info."""
+    """Roll the noise-off demonstrator from reset(seed) until pred(info) holds; returns the last
+    info."""
     obs, info = env.reset(seed=seed)
     script = S.demo_script(env, noise or S.DemoNoise.off(), np.random.default_rng(seed))
     for _, a in zip(range(max_steps), script):
@@ -31,7 +33,8 @@ def test_spaces_and_obs_layout(env):
     env.action_space.seed(0)
     a = env.action_space.sample()
     assert env.action_space.contains(a)
-    assert info["stage"] == 0 and info["stage_flags"].shape == (8,) and not info["stage_flags"].any()
+    assert (info["stage"] == 0 and info["stage_flags"].shape == (8,)
+            and not info["stage_flags"].any())
     lo, hi = E.OBS_LAYOUT["case_pos"]
     np.testing.assert_allclose(obs[lo:hi], env.body_pose("case")[0], atol=1e-6)
     assert abs(obs[E.OBS_LAYOUT["lid_angle"][0]] - env.lid_angle()) < 1e-6
@@ -62,7 +65,7 @@ def test_seeded_determinism():
     np.testing.assert_array_equal(np.stack(seq), traj[0])
 
 
-# ---------------------------------------------------------------- stage detector on hand-built states
+# ------------------------------------------------------------- stage detector on hand-built states
 def _seat(env, side):
     p, yaw = env.slot_world(side)
     env.set_object_pose(f"pod_{side}", p + np.array([0, 0, 0.0002]), yaw=yaw)
@@ -81,23 +84,23 @@ def test_stage_detector_hand_built_states():
         np.testing.assert_array_equal(si.flags, np.arange(8) < expected)
 
     check(0)
-    env.attach(0, "case")                       # 1 grasp case
+    env.attach(0, "case")                  # 1 grasp case
     check(1)
-    env.set_lid(1.6)                            # 2 open case
+    env.set_lid(1.6)                       # 2 open case
     check(2)
-    env.attach(1, "pod_R")                      # 3 grasp R pod
+    env.attach(1, "pod_R")                 # 3 grasp R pod
     check(3)
     env.detach(1)
-    _seat(env, "R")                             # 4 insert R pod
+    _seat(env, "R")                        # 4 insert R pod
     check(4)
-    env.attach(1, "pod_L")                      # 5 grasp L pod
+    env.attach(1, "pod_L")                 # 5 grasp L pod
     check(5)
     env.detach(1)
-    _seat(env, "L")                             # 6 insert L pod
+    _seat(env, "L")                        # 6 insert L pod
     check(6)
-    env.set_lid(0.0)                            # 7 close case
+    env.set_lid(0.0)                       # 7 close case
     check(7)
-    env.detach(0)                               # released but not on the pad: 7 needs the case held -> 0
+    env.detach(0)                          # released but not on the pad: 7 needs the case held -> 0
     check(0)
     yaw = E.mat_yaw(env.body_pose("case")[1])
     env.set_object_pose("case", (*E.PLACE_POS, 0.0), yaw=yaw)  # 8 place case (pods move with it)
@@ -105,9 +108,11 @@ def test_stage_detector_hand_built_states():
     _seat(env, "R")
     _seat(env, "L")
     check(8)
-    # negative cases: a pod 3 mm off its pocket axis is not seated; L inserted without R is not progress
+    # negative cases: a pod 3 mm off its pocket axis is not seated;
+    # L inserted without R is not progress
     p, yaw = env.slot_world("R")
-    env.set_object_pose("pod_R", p + np.array([0.0, 0.0, 0.012]), yaw=yaw)  # 12 mm proud of the floor
+    # 12 mm proud of the floor
+    env.set_object_pose("pod_R", p + np.array([0.0, 0.0, 0.012]), yaw=yaw)
     check(0)
     env.reset(seed=0)
     env.attach(0, "case")
@@ -127,7 +132,8 @@ def test_stage_detector_hand_built_states():
     ((0.0, 0.0), 12.0, False),      # yaw beyond ~7 deg
 ])
 def test_insertion_clearance(env, bias_xy, bias_yaw_deg, expect):
-    noise = S.DemoNoise.off(insert_bias_xy=bias_xy, insert_bias_yaw=np.deg2rad(bias_yaw_deg), max_retries=0)
+    noise = S.DemoNoise.off(insert_bias_xy=bias_xy, insert_bias_yaw=np.deg2rad(bias_yaw_deg),
+                            max_retries=0)
     r = S.run_demo(env, 0, noise, record=False)
     assert r["stage_reached"][2], "R pod was not grasped"
     assert bool(r["stage_reached"][3]) is expect
@@ -136,7 +142,8 @@ def test_insertion_clearance(env, bias_xy, bias_yaw_deg, expect):
 
 @pytest.mark.parametrize("task,expect", [("standard", False), ("easy", True)])
 def test_task_difficulty_sets_the_clearance(task, expect):
-    """A 3 mm slot error: beyond the standard task's 1.5 mm clearance, within the easy task's 5 mm."""
+    """A 3 mm slot error: beyond the standard task's 1.5 mm clearance, within the easy
+    task's 5 mm."""
     e = E.AirPodsEnv(task=task)
     r = S.run_demo(e, 0, S.DemoNoise.off(insert_bias_xy=(0.003, 0.0), max_retries=0), record=False)
     assert r["stage_reached"][2], "R pod was not grasped"
@@ -150,13 +157,14 @@ def test_task_difficulty_sets_grasp_radius_and_randomisation():
              (("standard", std), ("easy", easy))}
     spread = {k: np.abs(v - np.array(E.CASE_INIT)).max() for k, v in cases.items()}
     assert 0.015 < spread["standard"] <= 0.02 + 1e-3 and spread["easy"] <= 0.01 + 1e-3
-    for env in (std, easy):                                  # pinch 20 mm above the case grasp site, gripper shut
+    for env in (std, easy):  # pinch 20 mm above the case grasp site, gripper shut
         env.reset(seed=0)
         site = env.site_pos("case_grasp")
         yaw = E.nearest_mod_pi(E.mat_yaw(env.body_pose("case")[1]), env._yaw_cmd[0])
-        for _ in range(40):                                  # drive there with actions, gripper open
+        for _ in range(40):  # drive there with actions, gripper open
             a = np.zeros(10)
-            a[:3] = np.clip((site + np.array([0, 0, 0.02]) - env._p_cmd[0]) / E.DPOS_SCALE, -0.8, 0.8)
+            a[:3] = np.clip((site + np.array([0, 0, 0.02]) - env._p_cmd[0]) / E.DPOS_SCALE,
+                            -0.8, 0.8)
             a[3] = np.clip(E.wrap(yaw - env._yaw_cmd[0]) / E.DYAW_SCALE, -1, 1)
             a[4] = a[9] = -1.0
             env.step(a)
@@ -172,14 +180,16 @@ def test_task_difficulty_sets_grasp_radius_and_randomisation():
 
 def test_lid_hinge_limits_and_hold(env):
     env.reset(seed=0)
-    env.attach(0, "case")  # the left arm holds the case still (weld keeps the current relative pose)
+    # the left arm holds the case still (weld keeps the current relative pose)
+    env.attach(0, "case")
     hold = np.zeros(10)
     hold[4] = 1.0  # keep the left gripper closed
     lid = env.ids.body["lid"]
     lo, hi = E.LID_RANGE
     Rc = env.body_pose("case")[1]
     for sign, bound in ((+1, hi), (-1, lo)):
-        env.data.xfrc_applied[lid, 3:] = -sign * 0.05 * Rc[:, 0]  # 0.05 N m about the hinge (-x axis opens)
+        # 0.05 N m about the hinge (-x axis opens)
+        env.data.xfrc_applied[lid, 3:] = -sign * 0.05 * Rc[:, 0]
         for _ in range(15):
             env.step(hold)
         ang = env.lid_angle()
@@ -200,7 +210,8 @@ def test_disturbance_regrasp():
     assert env.held(1) is None and info["stage"] == 2
     p = env.body_pose("pod_R")[0]
     spot = np.array([E.TRAY_POS[0], E.TRAY_POS[1] + E.POD_TRAY_DY["R"]])
-    assert np.all(np.abs(p[:2] - spot) <= E.POD_RAND_XY + 1e-3) and abs(p[2] - (E.TRAY_TOP + E.POD_HALF[2])) < 2e-3
+    assert (np.all(np.abs(p[:2] - spot) <= E.POD_RAND_XY + 1e-3)
+            and abs(p[2] - (E.TRAY_TOP + E.POD_HALF[2])) < 2e-3)
 
 
 def test_disturbance_reopen():
@@ -283,11 +294,12 @@ def test_time_limit_truncates():
 
 # ---------------------------------------------------------------- relative observations
 def _relative_features_from_mujoco(env, f):
-    """The pod, case and yaw features of relative_features, recomputed from MuJoCo's own bodies, sites and geoms
-    (not from the observation or the module's constants, except the pod's half height): per pod its offset
-    from its seat in the case frame, R_case^T (p_pod - p_slot site) - (0, 0, pod half height), and sin/cos of
-    twice its yaw relative to the case; the case minus the place pad's centre (z 0); per arm sin/cos of twice the
-    pinch site's yaw relative to each pod.  Returns the largest errors against f, one per group."""
+    """The pod, case and yaw features of relative_features, recomputed from MuJoCo's own bodies,
+    sites and geoms (not from the observation or the module's constants, except the pod's half
+    height): per pod its offset from its seat in the case frame,
+    R_case^T (p_pod - p_slot site) - (0, 0, pod half height), and sin/cos of twice its yaw relative
+    to the case; the case minus the place pad's centre (z 0); per arm sin/cos of twice the pinch
+    site's yaw relative to each pod.  Returns the largest errors against f, one per group."""
     import mujoco
     m, d = env.model, env.data
     body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
@@ -299,9 +311,11 @@ def _relative_features_from_mujoco(env, f):
     err = np.zeros(4)
     for j, k in enumerate(("R", "L")):
         pod = body(f"pod_{k}")
-        seat = Rc.T @ (d.xpos[pod] - d.site_xpos[site(f"slot_{k}")]) - np.array([0.0, 0.0, E.POD_HALF[2]])
+        seat = (Rc.T @ (d.xpos[pod] - d.site_xpos[site(f"slot_{k}")])
+                - np.array([0.0, 0.0, E.POD_HALF[2]]))
         err[0] = max(err[0], np.abs(f[24 + 5 * j:27 + 5 * j] - seat).max())
-        err[1] = max(err[1], np.abs(f[27 + 5 * j:29 + 5 * j] - sincos2(yaw(d.xmat[pod]) - yc)).max())
+        err[1] = max(err[1],
+                     np.abs(f[27 + 5 * j:29 + 5 * j] - sincos2(yaw(d.xmat[pod]) - yc)).max())
     pad = d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "place_pad")]
     err[2] = np.abs(f[34:37] - (d.xpos[case] - np.array([pad[0], pad[1], 0.0]))).max()
     for i, arm in enumerate(E.ARMS):
@@ -313,13 +327,15 @@ def _relative_features_from_mujoco(env, f):
 
 
 def test_relative_observations_match_the_sites():
-    """obs_mode "relative": the 48 state numbers, then relative_features of them, which agree with MuJoCo's own
-    sites along a demonstration (the lid tab within 0.2 mm: the lid angle is read after the last substep's
-    integration, the sites before it), and a seated pod sits at its seat; the pod-seat, pod-yaw, case-pad and
-    hand-pod-yaw features agree with the same quantities recomputed from MuJoCo's bodies, sites and geoms."""
+    """obs_mode "relative": the 48 state numbers, then relative_features of them, which agree with
+    MuJoCo's own sites along a demonstration (the lid tab within 0.2 mm: the lid angle is read after
+    the last substep's integration, the sites before it), and a seated pod sits at its seat; the
+    pod-seat, pod-yaw, case-pad and hand-pod-yaw features agree with the same quantities recomputed
+    from MuJoCo's bodies, sites and geoms."""
     env = E.AirPodsEnv(obs_mode="relative")
     obs, _ = env.reset(seed=1)
-    assert obs.shape == env.observation_space.shape == (E.OBS_DIM + E.REL_DIM,) and obs.dtype == np.float32
+    assert (obs.shape == env.observation_space.shape == (E.OBS_DIM + E.REL_DIM,)
+            and obs.dtype == np.float32)
     script = S.demo_script(env, S.DemoNoise.off(), np.random.default_rng(1))
     worst, worst_more = np.zeros(4), np.zeros(4)
     for k, a in zip(range(400), script):
@@ -334,7 +350,7 @@ def test_relative_observations_match_the_sites():
             d = 2 * (hand_yaw - E.mat_yaw(env.body_pose("case")[1]))
             np.testing.assert_allclose(f[37 + 6 * i:39 + 6 * i], [np.sin(d), np.cos(d)], atol=1e-5)
         worst_more = np.maximum(worst_more, _relative_features_from_mujoco(env, f))
-        if info["stage"] >= 4:                          # the R pod is seated: its offset from the seat is small
+        if info["stage"] >= 4:  # the R pod is seated: its offset from the seat is small
             assert np.abs(f[24:27]).max() < E.CLEARANCE + 0.002 and f[28] > np.cos(np.deg2rad(20))
         if term or trunc:
             break

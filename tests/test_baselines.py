@@ -1,5 +1,6 @@
-"""Baselines (Sec. 4 "Baselines", baselines.py): every method's step on tiny tensors, where its gradients go, the
-RA-BC / AWR weights, RECAP's conditioning and CFG, QAM's lean adjoint, and Q-ascent on a toy analytic critic."""
+"""Baselines (Sec. 4 "Baselines", baselines.py): every method's step on tiny tensors, where its
+gradients go, the RA-BC / AWR weights, RECAP's conditioning and CFG, QAM's lean adjoint, and
+Q-ascent on a toy analytic critic."""
 import copy
 
 import pytest
@@ -45,8 +46,8 @@ def same(m, snap):
 
 
 class ToyHead(nn.Module):
-    """Analytic critic q(s, a) = -||a - target||^2 (both twins, targets alike), V = 0; its one parameter must stay
-    put."""
+    """Analytic critic q(s, a) = -||a - target||^2 (both twins, targets alike), V = 0; its one
+    parameter must stay put."""
 
     def __init__(self, target):
         super().__init__()
@@ -64,13 +65,14 @@ class ToyHead(nn.Module):
         return torch.zeros(s.shape[0]) + 0.0 * self.dummy
 
 
-# ---------------------------------------------------------------- every method: metrics, shapes, gradient routing
+# ------------------------------------------------- every method: metrics, shapes, gradient routing
 @pytest.mark.parametrize("method", bl.METHODS)
 def test_update_sample_and_where_gradients_go(method):
     torch.manual_seed(0)
     actor = make_actor(method)
     head = ValueHead(S, H * A, IQLConfig(hidden=32, layers=2))
-    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)          # no weight decay: a change means a gradient
+    # no weight decay: a change means a gradient
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
     bcfg = bl.BaselineConfig(hidden=32)
     extra = bl.make_extra(method, actor, S, A, H, bcfg, lr=1e-3)
     own = {k: v for k, v in extra.items() if isinstance(v, nn.Module)}
@@ -81,21 +83,25 @@ def test_update_sample_and_where_gradients_go(method):
     assert {"actor/loss", "actor/grad_norm"} <= set(m) and all(k.startswith("actor/") for k in m)
     assert all(isinstance(v, float) and torch.isfinite(torch.tensor(v)) for v in m.values()), m
     assert m["actor/grad_norm"] > 0
-    assert same(head, head0) and all(p.grad is None for p in head.parameters())         # critic never touched
+    # critic never touched
+    assert same(head, head0) and all(p.grad is None for p in head.parameters())
     if method in bl.FROZEN_BASE:
-        assert same(actor, actor0) and all(p.grad is None for p in actor.parameters())   # frozen BC base
-        assert own and all(not same(mod, own0[k]) for k, mod in own.items())                # its own modules move
+        # frozen BC base
+        assert same(actor, actor0) and all(p.grad is None for p in actor.parameters())
+        assert own and all(not same(mod, own0[k]) for k, mod in own.items())  # its own modules move
     else:
         assert not same(actor, actor0)
         assert ("actor/bc" in m) == (method != "qam" or bcfg.qam_train_base)
     if method == "qam":
-        assert not same(extra["bc"], own0["bc"]) and not same(extra["base"], own0["base"])   # BC flow, its EMA
+        # BC flow, its EMA
+        assert not same(extra["bc"], own0["bc"]) and not same(extra["base"], own0["base"])
     x = bl.sample_chunk(method, actor, extra, b["s"], torch.randn(B, H, A), T, bcfg)
     assert x.shape == (B, H, A) and torch.isfinite(x).all()
 
 
 def test_frozen_base_methods_start_at_the_base_policy():
-    """pld / rlt heads start at zero (a = clip(a_base) / a_ref), so before training they deploy the BC policy."""
+    """pld / rlt heads start at zero (a = clip(a_base) / a_ref), so before training they deploy the
+    BC policy."""
     torch.manual_seed(1)
     actor, bcfg = perturb(VelocityField(DCFG)), bl.BaselineConfig(hidden=32)
     s, x0 = torch.randn(B, S), torch.randn(B, H, A)
@@ -110,7 +116,7 @@ def test_frozen_base_methods_start_at_the_base_policy():
 def test_awr_weights_grow_with_advantage_and_clip():
     adv = torch.tensor([-1.0, 0.2, 0.4, 50.0])
     w = bl.awr_weights(adv, beta=1 / 3, w_max=100.0)
-    assert w[2] > w[1] > w[0]                                             # doubling A raises the weight
+    assert w[2] > w[1] > w[0]  # doubling A raises the weight
     torch.testing.assert_close(w[:3], torch.exp(3 * adv[:3]))
     assert w[3].item() == pytest.approx(100.0) and w.max() <= 100.0 + 1e-4  # clipped, not inf
 
@@ -120,21 +126,24 @@ def test_awr_update_uses_the_critic_advantage():
     torch.manual_seed(0)
     actor, b, bcfg = make_actor("awr"), make_batch(), bl.BaselineConfig(hidden=32)
     target = b["a"][0].clone()
-    head = ToyHead(target)                                               # sample 0 has A = 0, the rest A < 0
+    head = ToyHead(target)                                      # sample 0 has A = 0, the rest A < 0
 
     def one_step():
         a2 = copy.deepcopy(actor)
-        return bl.actor_update("awr", a2, torch.optim.Adam(a2.parameters()), {}, head, b, bcfg, 0, T, 1.0)
+        return bl.actor_update("awr", a2, torch.optim.Adam(a2.parameters()), {}, head, b, bcfg,
+                               0, T, 1.0)
     m_hi = one_step()
-    head.target = target + 3.0                                           # every A drops below -8
+    head.target = target + 3.0                                  # every A drops below -8
     m_lo = one_step()
-    assert m_hi["actor/adv_mean"] > m_lo["actor/adv_mean"] and m_hi["actor/w_mean"] > m_lo["actor/w_mean"]
+    assert (m_hi["actor/adv_mean"] > m_lo["actor/adv_mean"]
+            and m_hi["actor/w_mean"] > m_lo["actor/w_mean"])
 
 
 @pytest.mark.parametrize("mu_cons", [0.0, 0.5])
 def test_awr_loss_is_the_advantage_weighted_flow_matching_loss(monkeypatch, mu_cons):
-    """With x0 and t fixed, AWR's loss is mean_i w_i l_i by hand: w_i = min(exp(A_i / beta), w_max), A_i = min_j
-    Q_j(s_i, a_i) - V(s_i) from two different critics, l_i = ||v_theta(x_t, t, s) - u_t||^2 (+ mu_cons Eq. cons)."""
+    """With x0 and t fixed, AWR's loss is mean_i w_i l_i by hand: w_i = min(exp(A_i / beta), w_max),
+    A_i = min_j Q_j(s_i, a_i) - V(s_i) from two different critics,
+    l_i = ||v_theta(x_t, t, s) - u_t||^2 (+ mu_cons Eq. cons)."""
     import flowdpg
     torch.manual_seed(0)
     actor, b = make_actor("awr"), make_batch(n=16)
@@ -155,11 +164,12 @@ def test_awr_loss_is_the_advantage_weighted_flow_matching_loss(monkeypatch, mu_c
         fm = (vt - (b["a"] - x0)).pow(2).flatten(1).sum(-1)
         cons = (x_t + (1 - t.view(-1, 1, 1)) * vt - b["a"]).pow(2).flatten(1).sum(-1)
         per = fm + mu_cons * cons
-    assert (q1 < q2).any() and (q2 < q1).any()                       # the twin minimum switches in the batch
-    assert (w == 4.0).any() and (w < 1.0).any()                      # clipped and down-weighted samples
-    m = bl.actor_update("awr", actor, torch.optim.Adam(actor.parameters()), {}, head, b, bcfg, 0, T, 1.0)
+    assert (q1 < q2).any() and (q2 < q1).any()   # the twin minimum switches in the batch
+    assert (w == 4.0).any() and (w < 1.0).any()  # clipped and down-weighted samples
+    m = bl.actor_update("awr", actor, torch.optim.Adam(actor.parameters()), {}, head, b, bcfg,
+                        0, T, 1.0)
     assert m["actor/loss"] == pytest.approx((w * per).mean().item(), rel=1e-5)
-    assert m["actor/loss"] != pytest.approx(per.mean().item(), rel=1e-2)            # unweighted would differ
+    assert m["actor/loss"] != pytest.approx(per.mean().item(), rel=1e-2)  # unweighted would differ
     assert m["actor/bc"] == pytest.approx(fm.mean().item(), rel=1e-5)
     assert m["actor/adv_mean"] == pytest.approx(adv.mean().item(), rel=1e-5, abs=1e-6)
     assert m["actor/w_mean"] == pytest.approx(w.mean().item(), rel=1e-5)
@@ -169,8 +179,8 @@ def test_rabc_weights_follow_progress_eqs_8_9():
     mu, sigma, kappa = 0.05, 0.02, 0.05
     d = torch.tensor([-0.01, 0.0, 0.01, 0.02, 0.04, 0.06, 0.5])
     w = bl.rabc_weights(d, mu, sigma, kappa)
-    assert w[0] == 0 and (w[5:] == 1).all()                               # negative progress 0, above kappa 1
-    assert w[2] < w[3] < w[4] < 1                                         # doubling the delta raises the weight
+    assert w[0] == 0 and (w[5:] == 1).all()  # negative progress 0, above kappa 1
+    assert w[2] < w[3] < w[4] < 1            # doubling the delta raises the weight
     torch.testing.assert_close(w[3], torch.tensor((0.02 - (mu - 2 * sigma)) / (4 * sigma + 1e-6)))
     assert ((w >= 0) & (w <= 1)).all()
 
@@ -192,8 +202,10 @@ def test_rabc_update_zero_weight_for_negative_progress():
     b["phi_next"] = b["phi"] - 0.1
     b["phi_next"][:2] = b["phi"][:2] + 0.2                               # only two samples progress
     extra = bl.make_extra("rabc", actor, S, A, H, bcfg, lr=1e-3)
-    m = bl.actor_update("rabc", actor, torch.optim.Adam(actor.parameters()), extra, None, b, bcfg, 0, T, 1.0)
-    assert m["actor/w_zero_frac"] == pytest.approx(6 / 8) and m["actor/w_mean"] == pytest.approx(2 / 8)
+    m = bl.actor_update("rabc", actor, torch.optim.Adam(actor.parameters()), extra, None, b, bcfg,
+                        0, T, 1.0)
+    assert (m["actor/w_zero_frac"] == pytest.approx(6 / 8)
+            and m["actor/w_mean"] == pytest.approx(2 / 8))
 
 
 # ---------------------------------------------------------------- RECAP: conditioning, dropout, CFG
@@ -206,10 +218,13 @@ def test_recap_indicator_dropout_and_cfg():
     assert eps == 0.25 and torch.equal(ind, (adv > 0.25).float())
     ind_q, _ = bl.recap_indicator(adv, None, 0.25)
     assert ind_q.sum() == 2                                               # the top 25% of the batch
-    st, known = bl.recap_training_state(s, torch.ones(B), p_drop=0.5, generator=torch.Generator().manual_seed(3))
+    st, known = bl.recap_training_state(s, torch.ones(B), p_drop=0.5,
+                                        generator=torch.Generator().manual_seed(3))
     assert 0 < known.sum() < B and torch.equal(st[:, :S], s)
-    assert (st[known == 0, S:] == 0).all() and (st[known == 1, S:] == 1).all()  # dropped = [0, 0], good = [1, 1]
-    assert (bl.recap_state(s, torch.zeros(B), torch.ones(B))[:, S:] == torch.tensor([0.0, 1.0])).all()  # bad
+    # dropped = [0, 0], good = [1, 1]
+    assert (st[known == 0, S:] == 0).all() and (st[known == 1, S:] == 1).all()
+    assert (bl.recap_state(s, torch.zeros(B), torch.ones(B))[:, S:]
+            == torch.tensor([0.0, 1.0])).all()  # bad
     v_unc = actor(x, t, torch.cat([s, torch.zeros(B, 2)], -1))            # the unconditional model
     v_good = actor(x, t, torch.cat([s, torch.ones(B, 2)], -1))
     assert not torch.allclose(v_unc, v_good)
@@ -219,14 +234,15 @@ def test_recap_indicator_dropout_and_cfg():
     torch.testing.assert_close(bl.recap_velocity(actor, x, t, s, 2.0), v_unc + 2 * (v_good - v_unc))
     bcfg = bl.BaselineConfig(recap_w=1.0)
     x0 = torch.randn(B, H, A)
-    good = euler_integrate(lambda xx, tt, ss: actor(xx, tt, torch.cat([ss, torch.ones(B, 2)], -1)), s, x0, T)
+    good = euler_integrate(lambda xx, tt, ss: actor(xx, tt, torch.cat([ss, torch.ones(B, 2)], -1)),
+                           s, x0, T)
     torch.testing.assert_close(bl.sample_chunk("recap", actor, {}, s, x0, T, bcfg), good)
 
 
 # ---------------------------------------------------------------- QAM
 def test_qam_lean_adjoint_is_the_exact_gradient_when_fine_equals_base():
-    """With the fine flow equal to the base, lambda_i = inv_temp dQ(s, clip(x_T)) / dx_i through the discrete
-    trajectory (noise held fixed), computed here by autograd."""
+    """With the fine flow equal to the base, lambda_i = inv_temp dQ(s, clip(x_T)) / dx_i through the
+    discrete trajectory (noise held fixed), computed here by autograd."""
     torch.manual_seed(0)
     actor = make_actor("qam")
     base = copy.deepcopy(actor)
@@ -241,7 +257,8 @@ def test_qam_lean_adjoint_is_the_exact_gradient_when_fine_equals_base():
         ti = torch.full((B,), i * h)
         if i < T - 1:
             eps = torch.randn(x.shape, generator=g)
-            x = x + h * (2 * base(x, ti, s) - x / (i * h + h)) + (h * bl.qam_sigma2(i * h, h)) ** 0.5 * eps
+            x = (x + h * (2 * base(x, ti, s) - x / (i * h + h))
+                 + (h * bl.qam_sigma2(i * h, h)) ** 0.5 * eps)
         else:
             x = x + h * base(x, ti, s)
         x.retain_grad()
@@ -253,11 +270,13 @@ def test_qam_lean_adjoint_is_the_exact_gradient_when_fine_equals_base():
 
 
 def q_of_policy(method, actor, extra, head, s, x0, bcfg):
-    return head.q_min(s, bl.sample_chunk(method, actor, extra, s, x0, T, bcfg).clamp(-1, 1)).mean().item()
+    return head.q_min(
+        s, bl.sample_chunk(method, actor, extra, s, x0, T, bcfg).clamp(-1, 1)).mean().item()
 
 
 def toy_run(method, steps, bcfg, lr=1e-3, lr_extra=1e-3, setup=None):
-    """Q(s, policy(s, x0)) on fixed s, x0 before and after `steps` actor updates against the toy critic."""
+    """Q(s, policy(s, x0)) on fixed s, x0 before and after `steps` actor updates against the toy
+    critic."""
     torch.manual_seed(0)
     actor, head = make_actor(method), ToyHead(torch.full((H, A), 0.5))
     b = make_batch(1, n=16)
@@ -273,7 +292,8 @@ def toy_run(method, steps, bcfg, lr=1e-3, lr_extra=1e-3, setup=None):
 
 
 def test_qam_moves_the_flow_up_the_toy_critic():
-    q0, q1 = toy_run("qam", 40, bl.BaselineConfig(hidden=32, qam_train_base=False, qam_inv_temp=1.0))
+    q0, q1 = toy_run("qam", 40,
+                     bl.BaselineConfig(hidden=32, qam_train_base=False, qam_inv_temp=1.0))
     assert q1 > q0 + 1.0, (q0, q1)
 
 
@@ -288,7 +308,7 @@ def test_rlt_head_climbs_the_toy_critic():
 
 
 def test_dsrl_noise_actor_climbs_the_toy_critic():
-    def start_far(extra):                  # pi_w(s) = -0.9 * scale everywhere: far below the critic's optimum
+    def start_far(extra):  # pi_w(s) = -0.9 * scale everywhere: far below the critic's optimum
         nn.init.zeros_(extra["noise_actor"][-1].weight)
         nn.init.constant_(extra["noise_actor"][-1].bias, -1.5)
     q0, q1 = toy_run("dsrl", 100, bl.BaselineConfig(hidden=32), lr_extra=3e-3, setup=start_far)
@@ -305,7 +325,8 @@ def test_shape_and_config_errors():
     b = make_batch()
     b["phi"] = b["phi"][:, None]
     with pytest.raises(ValueError, match="phi"):
-        bl.actor_update("rabc", actor, None, {"stats": {"n": 0, "mean": 0.0, "m2": 0.0}}, None, b, bcfg, 0, T, 1.0)
+        bl.actor_update("rabc", actor, None, {"stats": {"n": 0, "mean": 0.0, "m2": 0.0}},
+                        None, b, bcfg, 0, T, 1.0)
     b = make_batch()
     b["a"] = b["a"].flatten(1)
     with pytest.raises(ValueError, match="batch a"):
@@ -324,7 +345,8 @@ def test_extra_state_round_trip():
     fresh = bl.make_extra("rlt", actor, S, A, H, bcfg, lr=1e-3)
     bl.load_extra_state(fresh, state)
     assert all(same(fresh[k], snapshot(extra[k])) for k in ("encoder", "decoder", "actor_head"))
-    assert fresh["opt_head"].state_dict()["state"].keys() == extra["opt_head"].state_dict()["state"].keys()
+    assert (fresh["opt_head"].state_dict()["state"].keys()
+            == extra["opt_head"].state_dict()["state"].keys())
     stats = bl.make_extra("rabc", actor, S, A, H, bcfg, lr=1e-3)
     bl.load_extra_state(stats, {"stats": {"n": 3, "mean": 0.1, "m2": 0.2}})
     assert stats["stats"] == {"n": 3, "mean": 0.1, "m2": 0.2}

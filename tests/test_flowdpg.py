@@ -27,7 +27,7 @@ def test_projection_identity_and_consistency_reduction():
     x_t, u_t = interpolate(x0, x1, t)
     a_hat = project_clean_action(x_t, t, v)
     w = (1 - t).view(-1, 1, 1)
-    torch.testing.assert_close(a_hat - x1, w * (v - u_t))                       # a_hat - x1 = (1-t)(v - u_t)
+    torch.testing.assert_close(a_hat - x1, w * (v - u_t))  # a_hat - x1 = (1-t)(v - u_t)
     cons = (a_hat - x1).pow(2).flatten(1).sum(-1)
     torch.testing.assert_close(cons, (w ** 2 * (v - u_t).pow(2)).flatten(1).sum(-1))
     assert not a_hat.requires_grad
@@ -38,7 +38,7 @@ def test_lambda_warmup_and_adaptive_shift_norms_per_sample():
     assert lambda_schedule(1000, 0.5, 2000) == pytest.approx(0.25)
     assert lambda_schedule(5000, 0.5, 2000) == 0.5
     g = torch.randn(B, H, A)
-    g[0] *= 1000.0                                                               # a sample with a huge gradient
+    g[0] *= 1000.0  # a sample with a huge gradient
     u = torch.randn(B, H, A)
     d = adaptive_shift(g, u, alpha=0.5, eps=1e-6)
     ratio = d.flatten(1).norm(dim=1) / u.flatten(1).norm(dim=1)
@@ -73,7 +73,7 @@ def test_flowdpg_gradient_matches_recap_when_v_exact():
     cfg, lam = FlowDPGConfig(), lambda_schedule(10_000, 0.5, 2000)
     loss, _ = flowdpg_loss(v, q_fn, s, x1, lam, cfg, x0=x0, t=t)
     grads = torch.autograd.grad(loss, list(v.parameters()))
-    # Eq. (flowdpg_grad_recap): -2 lam alpha ||u_t|| g / (||g|| + eps) . dv/dtheta, averaged over the batch
+    # Eq. (flowdpg_grad_recap): -2 lam alpha ||u_t|| g / (||g|| + eps) . dv/dtheta, batch mean
     x_t, u_t = interpolate(x0, x1, t)
     g = q_gradient(q_fn, s, x1)                                 # a_hat = x1 when v is exact
     coef = -2 * lam * cfg.alpha * u_t.flatten(1).norm(dim=1) / (g.flatten(1).norm(dim=1) + cfg.eps)
@@ -106,15 +106,17 @@ def test_shape_errors_are_clear():
     with pytest.raises(ValueError, match=r"s must be \(B, S\)"):
         flowdpg_loss(v, None, torch.randn(B, S, 1), torch.randn(B, H, A), 0.0, FlowDPGConfig())
     with pytest.raises(ValueError, match="flow time"):
-        flowdpg_loss(v, None, torch.randn(B, S), torch.randn(B, H, A), 0.0, FlowDPGConfig(), t=torch.rand(B, 1))
+        flowdpg_loss(v, None, torch.randn(B, S), torch.randn(B, H, A), 0.0, FlowDPGConfig(),
+                     t=torch.rand(B, 1))
     with pytest.raises(ValueError, match="v_theta expects"):
         v(torch.randn(B, H + 1, A), torch.rand(B), torch.randn(B, S))
 
 
 def test_bptt_equals_adjoint_gradient():
     torch.manual_seed(2)
-    v = VelocityField(DiTConfig(horizon=H, action_dim=A, state_dim=S, dim=32, depth=2, heads=4)).double()
-    with torch.no_grad():                                       # leave the zero-init: a non-trivial field
+    v = VelocityField(DiTConfig(horizon=H, action_dim=A, state_dim=S, dim=32, depth=2,
+                                heads=4)).double()
+    with torch.no_grad():  # leave the zero-init: a non-trivial field
         for p in v.parameters():
             p.add_(0.3 * torch.randn_like(p))
     head = ValueHead(S, H * A, IQLConfig(hidden=32, layers=2)).double()

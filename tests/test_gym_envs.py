@@ -1,4 +1,5 @@
-"""Both envs are Gymnasium environments: check_env, the registered ids, render(), seeding, wrappers on top.
+"""Both envs are Gymnasium environments: check_env, the registered ids, render(), seeding, wrappers
+on top.
 Run: pytest -q tests/test_gym_envs.py"""
 import os
 import subprocess
@@ -16,23 +17,27 @@ import airpods_env as E  # noqa: E402
 import airpods_scripted as S  # noqa: E402
 import toy_env  # noqa: E402
 
-INF_BOUND_WARNINGS = ["A Box observation space maximum value is infinity. This is probably too high.",
-                      "A Box observation space minimum value is -infinity. This is probably too low."]
+INF_BOUND_WARNINGS = [
+    "A Box observation space maximum value is infinity. This is probably too high.",
+    "A Box observation space minimum value is -infinity. This is probably too low."]
 
 
 def _messages(caught):
-    return sorted(str(w.message).replace("\x1b[33mWARN: ", "").replace("\x1b[0m", "") for w in caught)
+    return sorted(str(w.message).replace("\x1b[33mWARN: ", "").replace("\x1b[0m", "")
+                  for w in caught)
 
 
 # ---------------------------------------------------------------- Gymnasium's own checker
 @pytest.mark.parametrize("env_id,kwargs,expected_warnings", [
     ("flowdpg/Toy-v0", {}, []),
     ("flowdpg/AirPods-v0", {}, INF_BOUND_WARNINGS),
-    ("flowdpg/AirPodsEasy-v0", {"obs_mode": "pixels", "image_size": 32, "render_size": (60, 80)}, INF_BOUND_WARNINGS),
+    ("flowdpg/AirPodsEasy-v0", {"obs_mode": "pixels", "image_size": 32, "render_size": (60, 80)},
+     INF_BOUND_WARNINGS),
 ])
 def test_check_env_passes(env_id, kwargs, expected_warnings):
-    """check_env on the unwrapped env (it has a spec, so the render-mode and close checks run too). The only
-    warnings allowed are the AirPods state Boxes' infinite bounds: positions and joint angles have no hard limit."""
+    """check_env on the unwrapped env (it has a spec, so the render-mode and close checks run too).
+    The only warnings allowed are the AirPods state Boxes' infinite bounds: positions and joint
+    angles have no hard limit."""
     env = gymnasium.make(env_id, **kwargs)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -44,13 +49,14 @@ def test_check_env_passes(env_id, kwargs, expected_warnings):
 # ---------------------------------------------------------------- registration
 def test_make_builds_the_right_env_and_task():
     toy = gymnasium.make("flowdpg/Toy-v0")
-    assert type(toy.unwrapped) is toy_env.ToyEnv and toy.unwrapped.max_steps == toy_env.MAX_STEPS == 80
+    assert (type(toy.unwrapped) is toy_env.ToyEnv
+            and toy.unwrapped.max_steps == toy_env.MAX_STEPS == 80)
     std, easy = gymnasium.make("flowdpg/AirPods-v0"), gymnasium.make("flowdpg/AirPodsEasy-v0")
     assert type(std.unwrapped) is E.AirPodsEnv and type(easy.unwrapped) is E.AirPodsEnv
     assert std.unwrapped.task == E.TASKS["standard"] and std.unwrapped.task.clearance == 0.0015
     assert easy.unwrapped.task == E.TASKS["easy"] and easy.unwrapped.task.clearance == 0.005
     assert easy.unwrapped.task.grasp_radius_scale == 2.0
-    for env in (toy, std, easy):                     # the envs truncate themselves: no second TimeLimit
+    for env in (toy, std, easy):  # the envs truncate themselves: no second TimeLimit
         assert env.spec.max_episode_steps is None
         assert "TimeLimit" not in str(env)
     # the same seeded scene as a directly built env (the wrappers change nothing)
@@ -71,7 +77,8 @@ def test_make_builds_the_right_env_and_task():
 
 @pytest.mark.slow
 def test_registration_is_idempotent():
-    """Importing twice and reloading the modules neither warns nor raises, and make() still works."""
+    """Importing twice and reloading the modules neither warns nor raises, and make() still
+    works."""
     code = """if True:
         import importlib, warnings
         with warnings.catch_warnings(record=True) as caught:
@@ -88,16 +95,17 @@ def test_registration_is_idempotent():
         for w in caught:
             print(w.category.__name__, w.message)
     """
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "MUJOCO_GL": "egl"})
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "MUJOCO_GL": "egl"})
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "['flowdpg/AirPods-v0', 'flowdpg/AirPodsEasy-v0', 'flowdpg/Toy-v0'] 0"
+    assert (out.stdout.strip()
+            == "['flowdpg/AirPods-v0', 'flowdpg/AirPodsEasy-v0', 'flowdpg/Toy-v0'] 0")
 
 
 # ---------------------------------------------------------------- seeding
 def test_toy_seeding_is_the_default_rng_stream():
-    """reset(seed) draws from Gymnasium's np_random, which is np.random.default_rng(seed)'s stream: the start x
-    and the key are its first three draws."""
+    """reset(seed) draws from Gymnasium's np_random, which is np.random.default_rng(seed)'s stream:
+    the start x and the key are its first three draws."""
     obs, _ = gymnasium.make("flowdpg/Toy-v0").reset(seed=5)
     rng = np.random.default_rng(5)
     x0 = rng.uniform(-0.3, 0.3)
@@ -129,12 +137,14 @@ def _pixel_centroid(frame, colour):
     """(x, y) world position of the pixels of one colour (row 0 = top wall, 100 px per unit)."""
     rows, cols = np.nonzero(np.all(frame == np.array(colour, np.uint8), axis=-1))
     scale = 2 * toy_env.ARENA / toy_env.RENDER_SIZE
-    return np.array([(cols.mean() + 0.5) * scale - 1.0, 1.0 - (rows.mean() + 0.5) * scale]), len(rows)
+    return np.array([(cols.mean() + 0.5) * scale - 1.0,
+                     1.0 - (rows.mean() + 0.5) * scale]), len(rows)
 
 
 def test_toy_render_draws_the_scene_and_follows_the_agent():
     env = gymnasium.make("flowdpg/Toy-v0", render_mode="rgb_array")
-    assert env.render_mode == env.unwrapped.render_mode == "rgb_array" and toy_env.ToyEnv().render_mode is None
+    assert (env.render_mode == env.unwrapped.render_mode == "rgb_array"
+            and toy_env.ToyEnv().render_mode is None)
     with pytest.raises(RuntimeError, match="reset"):
         env.unwrapped.render()
     env.reset(seed=1)
@@ -142,16 +152,17 @@ def test_toy_render_draws_the_scene_and_follows_the_agent():
     assert f0.shape == (200, 200, 3) and f0.dtype == np.uint8
     C = toy_env.RENDER_COLOURS
     colours = {tuple(c) for c in f0.reshape(-1, 3)}
-    assert colours == {C["background"], C["goal"], C["block"], C["key"], C["agent"]}   # all five, nothing else
+    # all five, nothing else
+    assert colours == {C["background"], C["goal"], C["block"], C["key"], C["agent"]}
     u = env.unwrapped
     p_agent, n_agent = _pixel_centroid(f0, C["agent"])
     p_key, _ = _pixel_centroid(f0, C["key"])
-    np.testing.assert_allclose(p_agent, u.agent, atol=0.005)                 # within half a pixel
+    np.testing.assert_allclose(p_agent, u.agent, atol=0.005)  # within half a pixel
     np.testing.assert_allclose(p_key, u.key_home, atol=0.005)
-    assert 20 <= n_agent <= 36                                                # disc of radius 3 px
+    assert 20 <= n_agent <= 36                                # disc of radius 3 px
     _, n_block = _pixel_centroid(f0, C["block"])
-    assert n_block == 80 * 30                                                 # 0.8 x 0.3 units at 100 px/unit
-    env.step(np.array([0.0, 1.0]))                                            # one free step up: 5 px
+    assert n_block == 80 * 30                                 # 0.8 x 0.3 units at 100 px/unit
+    env.step(np.array([0.0, 1.0]))                            # one free step up: 5 px
     f1 = env.render()
     assert not np.array_equal(f0, f1)
     p1, _ = _pixel_centroid(f1, C["agent"])
@@ -170,7 +181,7 @@ def test_airpods_render_mode_rgb_array_and_none_give_the_front_frame():
     env.reset(seed=0)
     frame = env.render()
     assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8 and frame.std() > 5.0
-    legacy = E.AirPodsEnv(render_size=(120, 160))                 # no render_mode: existing callers' render()
+    legacy = E.AirPodsEnv(render_size=(120, 160))  # no render_mode: existing callers' render()
     legacy.reset(seed=0)
     assert legacy.render_mode is None
     assert np.abs(legacy.render().astype(int) - frame).mean() < 0.5
@@ -183,7 +194,8 @@ def test_airpods_render_mode_rgb_array_and_none_give_the_front_frame():
 
 # ---------------------------------------------------------------- Gymnasium wrappers on top
 def test_wrappers_time_limit_and_episode_statistics():
-    env = gymnasium.wrappers.RecordEpisodeStatistics(gymnasium.make("flowdpg/Toy-v0", max_episode_steps=10))
+    env = gymnasium.wrappers.RecordEpisodeStatistics(
+        gymnasium.make("flowdpg/Toy-v0", max_episode_steps=10))
     env.reset(seed=0)
     total, steps = 0.0, 0
     while True:
@@ -191,9 +203,10 @@ def test_wrappers_time_limit_and_episode_statistics():
         total, steps = total + r, steps + 1
         if term or trunc:
             break
-    assert steps == 10 and trunc and not term                     # TimeLimit's 10, before the env's own 80
+    assert steps == 10 and trunc and not term  # TimeLimit's 10, before the env's own 80
     assert info["episode"]["l"] == 10 and info["episode"]["r"] == pytest.approx(total)
-    # the AirPods scripted demonstration through the wrapped env: return = final stage = 8 (reward = stage change)
+    # the AirPods scripted demonstration through the wrapped env:
+    # return = final stage = 8 (reward = stage change)
     env = gymnasium.wrappers.RecordEpisodeStatistics(gymnasium.make("flowdpg/AirPods-v0"))
     obs, _ = env.reset(seed=0)
     script = S.demo_script(env.unwrapped, S.DemoNoise.off(), np.random.default_rng(0))

@@ -6,7 +6,15 @@ import torch
 import torch.nn as nn
 
 import train
-from iql import IQLConfig, ValueHead, bootstrap_target, critic_loss, ema_update, expectile_loss, value_loss
+from iql import (
+    IQLConfig,
+    ValueHead,
+    bootstrap_target,
+    critic_loss,
+    ema_update,
+    expectile_loss,
+    value_loss,
+)
 
 
 def expectile_by_bisection(x, tau):
@@ -32,7 +40,8 @@ def test_expectile_loss_recovers_tau_expectile():
             return loss
         opt.step(closure)
         assert abs(m.item() - expectile_by_bisection(x.numpy(), tau)) < 1e-6
-    assert abs(expectile_by_bisection(x.numpy(), 0.5) - x.mean().item()) < 1e-6   # tau = 0.5 is the mean
+    # tau = 0.5 is the mean
+    assert abs(expectile_by_bisection(x.numpy(), 0.5) - x.mean().item()) < 1e-6
     assert expectile_by_bisection(x.numpy(), 0.7) > x.mean().item() + 0.1
 
 
@@ -59,11 +68,12 @@ def test_value_is_the_tau_expectile_of_q_above_its_mean():
         opt.step()
     with torch.no_grad():
         V = head.value(states)
-        Q = torch.stack([FixedQ()(torch.cat([st.expand(len(acts), 2), acts.unsqueeze(-1)], -1)).squeeze(-1)
-                         for st in states])
-    # V(s) is the tau-expectile of Q(s, .) over the dataset actions: 3 s_0 + 0.1625 here (by hand: 0.7 * (0.259375
-    # + 0.8375) = 0.3 * (7 * 0.1625 + 1.421875)).  The tolerance is well inside the gaps to the neighbouring
-    # expectiles (tau 0.65: -0.048, tau 0.75: +0.056; tau 0.5, the mean: -0.16)
+        Q = torch.stack([FixedQ()(torch.cat([st.expand(len(acts), 2), acts.unsqueeze(-1)], -1))
+                         .squeeze(-1) for st in states])
+    # V(s) is the tau-expectile of Q(s, .) over the dataset actions: 3 s_0 + 0.1625 here (by hand:
+    # 0.7 * (0.259375 + 0.8375) = 0.3 * (7 * 0.1625 + 1.421875)).  The tolerance is well inside the
+    # gaps to the neighbouring expectiles (tau 0.65: -0.048, tau 0.75: +0.056;
+    # tau 0.5, the mean: -0.16)
     e = torch.tensor([expectile_by_bisection(q.double().numpy(), 0.7) for q in Q], dtype=V.dtype)
     torch.testing.assert_close(e, 3 * states[:, 0] + 0.1625, rtol=0, atol=1e-6)
     assert (V - e).abs().max() < 1e-3, (V, e)
@@ -99,36 +109,43 @@ def test_bootstrap_uses_gamma_power_h_and_terminals():
 
 
 def test_critic_layer_norm_puts_one_layernorm_in_each_hidden_layer():
-    plain, ln = (ValueHead(3, 4, IQLConfig(hidden=8, layers=2, layer_norm=f)) for f in (False, True))
+    plain, ln = (ValueHead(3, 4, IQLConfig(hidden=8, layers=2, layer_norm=f))
+                 for f in (False, True))
     count = lambda net: sum(isinstance(m, torch.nn.LayerNorm) for m in net)
     assert [count(n) for n in (plain.v, plain.q1, plain.q2)] == [0, 0, 0]
     assert [count(n) for n in (ln.v, ln.q1, ln.q2, ln.q1_target, ln.q2_target)] == [2] * 5
     s, a = torch.randn(5, 3), torch.randn(5, 4)
     assert ln.q_min(s, a).shape == (5,) and ln.value(s).shape == (5,)
     cfg, _ = train.parse_args(["--env", "toy", "--critic-layer-norm"])
-    assert train.iql_cfg(cfg).layer_norm and not train.iql_cfg(train.parse_args(["--env", "toy"])[0]).layer_norm
+    assert (train.iql_cfg(cfg).layer_norm
+            and not train.iql_cfg(train.parse_args(["--env", "toy"])[0]).layer_norm)
 
 
 def test_critic_dropout_acts_in_the_critic_losses_only():
-    """--critic-dropout: a Dropout after each hidden Linear of both critics and their targets (none in V).  The
-    agent's head stays in eval mode (deterministic Q for the actor's gradient) except inside update's critic
-    losses, where the dropout draws: one batch under two seeds gives two different critic steps."""
+    """--critic-dropout: a Dropout after each hidden Linear of both critics and their targets (none
+    in V).  The agent's head stays in eval mode (deterministic Q for the actor's gradient) except
+    inside update's critic losses, where the dropout draws: one batch under two seeds gives two
+    different critic steps."""
     cfg, _ = train.parse_args(["--env", "toy", "--critic-dropout", "0.5", "--critic-hidden", "16"])
     ag = train.make_agent(cfg, 5, 2, "flowdpg")
     count = lambda net: sum(isinstance(m, torch.nn.Dropout) for m in net)
-    assert [count(n) for n in (ag.head.v, ag.head.q1, ag.head.q2, ag.head.q1_target)] == [0, 3, 3, 3]
+    assert ([count(n) for n in (ag.head.v, ag.head.q1, ag.head.q2, ag.head.q1_target)]
+            == [0, 3, 3, 3])
     assert not ag.head.training
     s, a = torch.randn(32, 5), torch.randn(32, cfg.horizon, 2)
-    assert torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))               # eval mode: deterministic
+    assert torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))  # eval mode: deterministic
     ag.head.train()
-    assert not torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))           # train mode: the dropout draws
+    # train mode: the dropout draws
+    assert not torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))
     ag.head.eval()
-    b = {"s": s, "a": a, "r": torch.randn(32), "s_next": torch.randn(32, 5), "done": torch.zeros(32)}
+    b = {"s": s, "a": a, "r": torch.randn(32), "s_next": torch.randn(32, 5),
+         "done": torch.zeros(32)}
     twin = copy.deepcopy(ag)
-    for agent, seed in ((ag, 1), (twin, 2)):       # one batch, two dropout draws: the critics' steps differ
+    # one batch, two dropout draws: the critics' steps differ
+    for agent, seed in ((ag, 1), (twin, 2)):
         torch.manual_seed(seed)
         train.update(agent, b, cfg, 1, diagnostics=False)
-    assert not ag.head.training                                                # update leaves it in eval mode
+    assert not ag.head.training  # update leaves it in eval mode
     assert not torch.equal(ag.head.q1[0].weight, twin.head.q1[0].weight)
     plain_cfg, _ = train.parse_args(["--env", "toy", "--critic-hidden", "16"])
     plain = train.make_agent(plain_cfg, 5, 2, "flowdpg")
@@ -141,7 +158,8 @@ def test_critic_dropout_acts_in_the_critic_losses_only():
 
 
 class LinearQ(nn.Module):
-    """Q(s, a) = [s, a] . w + b with fixed w, b: a known critic whose action gradient is w's action part."""
+    """Q(s, a) = [s, a] . w + b with fixed w, b: a known critic whose action gradient is w's action
+    part."""
 
     def __init__(self, w, b=0.0):
         super().__init__()
@@ -153,7 +171,8 @@ class LinearQ(nn.Module):
 
 
 class MinQ(nn.Module):
-    """min(Q_a, Q_b) as one network: a head with this as both twins has the same min_i Q_i as (Q_a, Q_b)."""
+    """min(Q_a, Q_b) as one network: a head with this as both twins has the same min_i Q_i as
+    (Q_a, Q_b)."""
 
     def __init__(self, qa, qb):
         super().__init__()
@@ -164,8 +183,8 @@ class MinQ(nn.Module):
 
 
 def _twin_head(S, C, seed):
-    """A value head whose online twins and target twins are four different linear critics, each pair crossing
-    inside the batch (so the per-sample minimum takes each twin somewhere)."""
+    """A value head whose online twins and target twins are four different linear critics, each pair
+    crossing inside the batch (so the per-sample minimum takes each twin somewhere)."""
     g = torch.Generator().manual_seed(seed)
     head = ValueHead(S, C, IQLConfig(hidden=16, layers=2))
     w = [torch.randn(S + C, generator=g) for _ in range(4)]
@@ -175,8 +194,8 @@ def _twin_head(S, C, seed):
 
 
 def test_twin_minimum_is_per_sample_in_q_min_value_loss_and_the_actor_gradient():
-    """Two different critics: q_min, the target minimum in Eq. (vloss) and g = grad_a min_i Q_i (Eq. qgrad) each
-    take, sample by sample, the smaller twin; a max, or Q_1 alone, fails."""
+    """Two different critics: q_min, the target minimum in Eq. (vloss) and g = grad_a min_i Q_i
+    (Eq. qgrad) each take, sample by sample, the smaller twin; a max, or Q_1 alone, fails."""
     from flowdpg import q_gradient
     S, C, Bt = 3, 4, 32
     head, w = _twin_head(S, C, seed=0)
@@ -185,29 +204,33 @@ def test_twin_minimum_is_per_sample_in_q_min_value_loss_and_the_actor_gradient()
     sa = torch.cat([s, a], -1)
     q1, q2, q1t, q2t = sa @ w[0] + 0.3, sa @ w[1] - 0.2, sa @ w[2] + 0.1, sa @ w[3]
     first, first_t = q1 < q2, q1t < q2t
-    assert 0 < first.sum() < Bt and 0 < first_t.sum() < Bt                 # the minimum switches twins
+    assert 0 < first.sum() < Bt and 0 < first_t.sum() < Bt  # the minimum switches twins
     torch.testing.assert_close(head.q_min(s, a), torch.where(first, q1, q2))
     torch.testing.assert_close(head.q_min(s, a, target=True), torch.where(first_t, q1t, q2t))
     # Eq. (vloss): expectile regression on the target twins' minimum
     u = torch.where(first_t, q1t, q2t) - head.value(s)
     expected = (torch.abs(0.7 - (u < 0).float()) * u ** 2).mean()
     torch.testing.assert_close(value_loss(head, s, a, 0.7), expected)
-    # Eq. (qgrad) through q_fn = head.q_min: each sample's gradient is its smaller twin's action weights
+    # Eq. (qgrad) through q_fn = head.q_min:
+    # each sample's gradient is its smaller twin's action weights
     grad = q_gradient(lambda s_, a_: head.q_min(s_, a_), s, a.view(Bt, 2, 2))
-    torch.testing.assert_close(grad.flatten(1), torch.where(first[:, None], w[0][S:], w[1][S:]).expand(Bt, C))
+    torch.testing.assert_close(grad.flatten(1),
+                               torch.where(first[:, None], w[0][S:], w[1][S:]).expand(Bt, C))
 
 
 def test_actor_step_uses_the_twin_minimum():
-    """train.actor_step's g comes from min_i Q_i: an agent with twins (Q_a, Q_b) takes the same step as one whose
-    twins are both min(Q_a, Q_b), and not the step of one whose twins are both Q_a."""
-    cfg, _ = train.parse_args(["--env", "toy", "--n-warmup", "0", "--critic-hidden", "16", "--batch-size", "16"])
+    """train.actor_step's g comes from min_i Q_i: an agent with twins (Q_a, Q_b) takes the same step
+    as one whose twins are both min(Q_a, Q_b), and not the step of one whose twins are both Q_a."""
+    cfg, _ = train.parse_args(["--env", "toy", "--n-warmup", "0", "--critic-hidden", "16",
+                               "--batch-size", "16"])
     torch.manual_seed(0)
     base = train.make_agent(cfg, 5, 2, "flowdpg")
     head, _ = _twin_head(5, cfg.horizon * 2, seed=2)
     g = torch.Generator().manual_seed(3)
-    b = {"s": torch.randn(16, 5, generator=g), "a": torch.rand(16, cfg.horizon, 2, generator=g) * 2 - 1}
+    b = {"s": torch.randn(16, 5, generator=g),
+         "a": torch.rand(16, cfg.horizon, 2, generator=g) * 2 - 1}
     with torch.no_grad():
-        for p in base.actor.parameters():                   # off the zero init, so a_hat spreads and g matters
+        for p in base.actor.parameters():  # off the zero init, so a_hat spreads and g matters
             p.add_(0.05 * torch.randn(p.shape, generator=g))
     sa = torch.cat([b["s"], b["a"].flatten(1)], -1)
     first = head.q1(sa) < head.q2(sa)
@@ -228,11 +251,12 @@ def test_actor_step_uses_the_twin_minimum():
 
 
 def test_critic_action_noise_regresses_q_at_the_noisy_chunk():
-    """--critic-action-noise: Eq. (qloss) at a + sigma z, z ~ N(0, I) drawn from torch's generator; 0 is the clean
-    loss, and the noisy loss equals the clean loss at the same perturbed chunk."""
+    """--critic-action-noise: Eq. (qloss) at a + sigma z, z ~ N(0, I) drawn from torch's generator;
+    0 is the clean loss, and the noisy loss equals the clean loss at the same perturbed chunk."""
     torch.manual_seed(0)
     head = ValueHead(3, 8, IQLConfig(hidden=16, layers=2))
-    s, a, r, s2, d = torch.randn(5, 3), torch.randn(5, 4, 2), torch.randn(5), torch.randn(5, 3), torch.zeros(5)
+    s, a, r, s2, d = (torch.randn(5, 3), torch.randn(5, 4, 2), torch.randn(5), torch.randn(5, 3),
+                      torch.zeros(5))
     clean = critic_loss(head, s, a, r, s2, d, 0.99, 4)
     assert critic_loss(head, s, a, r, s2, d, 0.99, 4, action_noise=0.0) == clean
     torch.manual_seed(1)

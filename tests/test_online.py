@@ -1,6 +1,7 @@
-"""The online phase of train.py, each guarantee checked on its own (not against a reference run, which would share
-a bug): the N_sync sync of the deployed policy, lambda carrying on at N_off + k, the online critic warm-up, a
-NaN loss, Ctrl-C with the rollout worker, and a rollout worker that keeps dying."""
+"""The online phase of train.py, each guarantee checked on its own (not against a reference run,
+which would share a bug): the N_sync sync of the deployed policy, lambda carrying on at N_off + k,
+the online critic warm-up, a NaN loss, Ctrl-C with the rollout worker, and a rollout worker that
+keeps dying."""
 import dataclasses
 import os
 import signal
@@ -28,8 +29,9 @@ def same(a, b):
 
 @pytest.fixture
 def online_steps(monkeypatch):
-    """Spy on train.update: {online step k: (agent.policy before, agent.policy after, critics before, critics
-    after)}; update's step is N_off + k online (lambda's step), 1..N_off offline (--method flowdpg)."""
+    """Spy on train.update: {online step k: (agent.policy before, agent.policy after, critics
+    before, critics after)}; update's step is N_off + k online (lambda's step), 1..N_off offline
+    (--method flowdpg)."""
     seen, real = {}, train.update
 
     def spy(agent, batch, cfg, k, *a, **kw):
@@ -44,11 +46,11 @@ def online_steps(monkeypatch):
 
 @pytest.mark.slow
 def test_the_deployed_policy_is_synced_every_n_sync_steps(tmp_path, monkeypatch, online_steps):
-    """In-process rollouts every 5 steps (steps 1, 6, 11), N_sync 5, 12 online steps, an EMA of the weights (the
-    deployed policy is the EMA copy, not the raw actor): the rollouts of step 1 run the offline policy, those of
-    step 6 the policy as of step 5, those of step 11 the policy as of step 10, and the checkpoint's deployed
-    policy is the policy of step 10, not that of step 12."""
-    rolled = []                                                        # the weights each rollout batch ran
+    """In-process rollouts every 5 steps (steps 1, 6, 11), N_sync 5, 12 online steps, an EMA of the
+    weights (the deployed policy is the EMA copy, not the raw actor): the rollouts of step 1 run the
+    offline policy, those of step 6 the policy as of step 5, those of step 11 the policy as of
+    step 10, and the checkpoint's deployed policy is the policy of step 10, not that of step 12."""
+    rolled = []  # the weights each rollout batch ran
     real = online.make_policy
 
     def spy(actor, norm, cfg, gen, sampler=None, explore=False):
@@ -57,7 +59,8 @@ def test_the_deployed_policy_is_synced_every_n_sync_steps(tmp_path, monkeypatch,
         return real(actor, norm, cfg, gen, sampler, explore)
     monkeypatch.setattr(online, "make_policy", spy)
     run = str(tmp_path / "run")
-    train.main(TINY + ["--method", "flowdpg", "--n-on", "12", "--ema-decay", "0.5", "--run-dir", run])
+    train.main(TINY + ["--method", "flowdpg", "--n-on", "12", "--ema-decay", "0.5",
+                       "--run-dir", run])
     assert sorted(online_steps) == list(range(1, 13))
     policy_after = {k: v[2] for k, v in online_steps.items()}
     offline = torch.load(os.path.join(run, "ckpt_flowdpg_offline.pt"), weights_only=True)
@@ -73,10 +76,11 @@ def test_the_deployed_policy_is_synced_every_n_sync_steps(tmp_path, monkeypatch,
 
 @pytest.mark.slow
 def test_lambda_carries_on_from_n_off_in_the_online_phase(tmp_path):
-    """N_warmup 40 > N_off 20: offline lambda_k = 0.5 k / 40 (k = 1..20, up to 0.25), online it goes on at
-    N_off + k (0.2625 .. 0.375), and does not start again from 0."""
+    """N_warmup 40 > N_off 20: offline lambda_k = 0.5 k / 40 (k = 1..20, up to 0.25), online it goes
+    on at N_off + k (0.2625 .. 0.375), and does not start again from 0."""
     run = str(tmp_path / "run")
-    train.main(TINY + ["--method", "flowdpg", "--n-warmup", "40", "--log-every", "1", "--run-dir", run])
+    train.main(TINY + ["--method", "flowdpg", "--n-warmup", "40", "--log-every", "1",
+                       "--run-dir", run])
     rows = read_metrics(run)
     for phase, ks in (("flowdpg_offline", range(1, 21)), ("flowdpg_online", range(21, 31))):
         got = [(r["step"], r["actor/lambda"]) for r in rows if r["phase"] == phase]
@@ -85,24 +89,26 @@ def test_lambda_carries_on_from_n_off_in_the_online_phase(tmp_path):
 
 @pytest.mark.slow
 def test_critic_warmup_on_updates_the_critics_alone_first(tmp_path, online_steps):
-    """--critic-warmup-on 4: online steps 1-4 change the critics and leave the actor as it was (nothing logged
-    for it); steps 5-10 change both."""
+    """--critic-warmup-on 4: online steps 1-4 change the critics and leave the actor as it was
+    (nothing logged for it); steps 5-10 change both."""
     run = str(tmp_path / "run")
-    train.main(TINY + ["--method", "flowdpg", "--critic-warmup-on", "4", "--log-every", "1", "--run-dir", run])
+    train.main(TINY + ["--method", "flowdpg", "--critic-warmup-on", "4", "--log-every", "1",
+                       "--run-dir", run])
     assert sorted(online_steps) == list(range(1, 11))
     for k, (pol0, head0, pol1, head1) in online_steps.items():
-        assert not same(head0, head1), k                                  # the critics train at every step
-        assert same(pol0, pol1) == (k <= 4), k                            # the actor from step 5 on
+        assert not same(head0, head1), k                          # the critics train at every step
+        assert same(pol0, pol1) == (k <= 4), k                    # the actor from step 5 on
     rows = [r for r in read_metrics(run) if r["phase"] == "flowdpg_online"]
     assert [r["step"] for r in rows] == list(range(1, 11))
-    assert [("actor/loss" in r, "critic/q_loss" in r) for r in rows] == [(False, True)] * 4 + [(True, True)] * 6
+    assert ([("actor/loss" in r, "critic/q_loss" in r) for r in rows]
+            == [(False, True)] * 4 + [(True, True)] * 6)
 
 
 @pytest.mark.slow
 def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypatch, capsys):
-    """A NaN reward in the mini-batch of online step 7 (checkpoints every 5 steps): the command line stops with
-    one line naming the phase, its step and the metric; the phase's checkpoint still holds step 5, finite, and
-    --resume continues from there to the end."""
+    """A NaN reward in the mini-batch of online step 7 (checkpoints every 5 steps): the command line
+    stops with one line naming the phase, its step and the metric; the phase's checkpoint still
+    holds step 5, finite, and --resume continues from there to the end."""
     run = str(tmp_path / "run")
     argv = TINY + ["--method", "flowdpg", "--ckpt-every", "5", "--run-dir", run]
     real, calls = train.mixed_batch, []
@@ -117,8 +123,8 @@ def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypat
     monkeypatch.setattr(train, "mixed_batch", poisoned)
     with pytest.raises(SystemExit) as e:
         train.run_cli(lambda: train.main(argv))
-    assert e.value.code == ("error: critic/q_loss became nan at flowdpg_online step 7/10; stopping (last "
-                            "checkpoint kept)")
+    assert e.value.code == ("error: critic/q_loss became nan at flowdpg_online step 7/10; stopping "
+                            "(last checkpoint kept)")
     ck = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
     assert ck["step"] == 5 and not ck["done"]
     for part in ("actor", "head", "deployed"):
@@ -134,20 +140,22 @@ def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypat
 
 @pytest.mark.slow
 def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tmp_path, capsys):
-    """Ctrl-C (SIGINT to the foreground process group, as a terminal sends it) during the online phase with
-    --async-rollouts: the learner exits with its one-line message, the rollout worker is gone, and the online
-    checkpoint is intact: --resume continues from it."""
+    """Ctrl-C (SIGINT to the foreground process group, as a terminal sends it) during the online
+    phase with --async-rollouts: the learner exits with its one-line message, the rollout worker is
+    gone, and the online checkpoint is intact: --resume continues from it."""
     run = str(tmp_path / "run")
-    n_on = 400                      # long enough that the signal lands mid-phase on a fast, idle machine too
-    args = [sys.executable, "train.py", *TINY, "--method", "flowdpg", "--n-on", str(n_on), "--ckpt-every", "5",
-            "--diag-every", "1000", "--async-rollouts", "--run-dir", run]
+    n_on = 400  # long enough that the signal lands mid-phase on a fast, idle machine too
+    args = [sys.executable, "train.py", *TINY, "--method", "flowdpg", "--n-on", str(n_on),
+            "--ckpt-every", "5", "--diag-every", "1000", "--async-rollouts", "--run-dir", run]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     ck = os.path.join(run, "ckpt_flowdpg_online.pt")
     with open(tmp_path / "out.txt", "w+") as log:
-        # its own group, as a terminal's foreground job; SIGINT at its default even where this test runs with it
-        # ignored (a background job of a non-interactive shell inherits SIG_IGN, and Python then keeps it)
-        proc = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True, env=env,
-                                start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        # its own group, as a terminal's foreground job; SIGINT at its default even where this test
+        # runs with it ignored (a background job of a non-interactive shell inherits SIG_IGN, and
+        # Python then keeps it)
+        proc = subprocess.Popen(args, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True,
+                                env=env, start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline, step = time.time() + 300, None
         try:
             while time.time() < deadline and proc.poll() is None and step is None:
@@ -170,14 +178,16 @@ def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tm
     worker = int(text.split("[online] rollout worker started (pid ")[1].split(";")[0])
     assert worker in children
     assert proc.returncode == 1, text[-2000:]
-    assert text.rstrip().endswith("interrupted: the last checkpoint is kept; rerun with --resume to continue")
+    assert text.rstrip().endswith("interrupted: the last checkpoint is kept; "
+                                  "rerun with --resume to continue")
     assert "Traceback" not in text, text[-3000:]
-    assert wait_gone(children, timeout=15) == []                       # the worker (and any helper) ended too
-    kept = torch.load(ck, weights_only=True)                             # intact: loadable, mid-phase
+    assert wait_gone(children, timeout=15) == []  # the worker (and any helper) ended too
+    kept = torch.load(ck, weights_only=True)  # intact: loadable, mid-phase
     assert kept["phase"] == "flowdpg_online" and step <= kept["step"] < n_on and not kept["done"]
     assert kept["n_eps"] > 0 and len(kept["on_buf"]["s"]) > 0
     capsys.readouterr()
-    assert "FlowDPG (+online)" in train.main(args[2:] + ["--resume"])     # in process: no second python start
+    # in process: no second python start
+    assert "FlowDPG (+online)" in train.main(args[2:] + ["--resume"])
     assert f"[flowdpg_online] resumed at step {kept['step']}/{n_on}" in capsys.readouterr().out
     final = torch.load(ck, weights_only=True)
     assert final["done"] and final["step"] == n_on and final["n_eps"] >= kept["n_eps"]
@@ -185,15 +195,18 @@ def test_ctrl_c_in_the_online_phase_stops_the_worker_and_keeps_the_checkpoint(tm
 
 @pytest.mark.slow
 def test_a_rollout_worker_that_keeps_dying_is_a_clear_error_not_a_hang(capsys):
-    """A worker that dies at every start (here: an env it cannot build) is restarted max_restarts times, then
-    poll raises an error that says so, long before its own timeout; stop() then returns at once."""
+    """A worker that dies at every start (here: an env it cannot build) is restarted max_restarts
+    times, then poll raises an error that says so, long before its own timeout; stop() then returns
+    at once."""
     cfg, _ = train.parse_args(["--env", "toy", "--rollout-episodes", "1"])
     norm = data.Normalizer.fit(data.ENVS["toy"]("standard")["demos"](2, 0, "data"))
     actor = train.make_agent(cfg, 5, 2, "flowdpg").actor
-    w = rollouts.RolloutWorker(dataclasses.replace(cfg, env="no-such-env"), norm, actor, seed0=0, max_restarts=1)
+    w = rollouts.RolloutWorker(dataclasses.replace(cfg, env="no-such-env"), norm, actor, seed0=0,
+                               max_restarts=1)
     t0 = time.time()
     try:
-        with pytest.raises(RuntimeError, match=r"^rollout worker died 2 times \(exit code 1\); stopping$"):
+        with pytest.raises(RuntimeError,
+                           match=r"^rollout worker died 2 times \(exit code 1\); stopping$"):
             w.poll(block=True, timeout=60)
         assert time.time() - t0 < 50 and w.restarts == 1 and not w.proc.is_alive()
         assert capsys.readouterr().out.count("rollout worker died (exit code 1); restart 1/1") == 1
@@ -203,8 +216,9 @@ def test_a_rollout_worker_that_keeps_dying_is_a_clear_error_not_a_hang(capsys):
 
 
 def test_online_bc_rows_mask_the_demonstrations_and_the_successful_episodes():
-    """--online-bc-rows: the batch's first int(n (1 - ratio)) rows are D_off's; "d_off" masks them, and
-    "d_off+success" adds D_on's rows of successful episodes.  "all" adds no mask (Algorithm 1)."""
+    """--online-bc-rows: the batch's first int(n (1 - ratio)) rows are D_off's; "d_off" masks them,
+    and "d_off+success" adds D_on's rows of successful episodes.  "all" adds no mask
+    (Algorithm 1)."""
     def buf(n, success):
         return {"s": torch.zeros(n, 3), "a": torch.zeros(n, 2, 1), "r": torch.zeros(n),
                 "ep_success": torch.tensor([float(success)] * n)}
@@ -216,7 +230,7 @@ def test_online_bc_rows_mask_the_demonstrations_and_the_successful_episodes():
     assert b["bc_mask"].tolist() == [True] * 8 + [False] * 8
     b = train.mixed_batch(off, on, 16, 0.5, g, "d_off+success")
     assert b["bc_mask"].tolist() == [True] * 8 + (b["ep_success"][8:] > 0.5).tolist()
-    assert 0 < int(b["ep_success"][8:].sum()) < 8                     # both kinds of D_on row were drawn
+    assert 0 < int(b["ep_success"][8:].sum()) < 8  # both kinds of D_on row were drawn
 
 
 def test_explore_sigma_scales_the_online_collection_s_noise_only():
@@ -225,8 +239,9 @@ def test_explore_sigma_scales_the_online_collection_s_noise_only():
                            torch.ones(1).numpy())
     actor = type("A", (), {"cfg": type("C", (), {"action_dim": 1})})()
     x0_of = lambda explore, sigma: rollouts.make_policy(
-        actor, norm, dataclasses.replace(cfg, explore_sigma=sigma), torch.Generator().manual_seed(1),
-        sampler=lambda s, x0: x0, explore=explore)(torch.zeros(4, 2).numpy())
+        actor, norm, dataclasses.replace(cfg, explore_sigma=sigma),
+        torch.Generator().manual_seed(1), sampler=lambda s, x0: x0,
+        explore=explore)(torch.zeros(4, 2).numpy())
     drawn, scaled = x0_of(True, 1.0), x0_of(True, 0.3)
     assert abs(drawn).max() > 0.1 and (abs(scaled - 0.3 * drawn) < 1e-6).all()
     assert (x0_of(False, 0.3) == 0).all() and (x0_of(True, 0.0) == 0).all()   # deployment: x0 = 0

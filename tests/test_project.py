@@ -1,5 +1,6 @@
-"""The project's promises about itself: the README's result tables are its committed files, no file names a
-work period or an issue number, the toy runs without MuJoCo, and the import graph runs one way."""
+"""The project's promises about itself: the README's result tables are its committed files, no file
+names a work period or an issue number, the toy runs without MuJoCo, and the import graph runs one
+way."""
 import ast
 import glob
 import os
@@ -15,46 +16,53 @@ from tools import results  # noqa: E402
 
 
 def tracked(*patterns):
-    out = subprocess.run(["git", "ls-files", "--", *patterns], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run(["git", "ls-files", "--", *patterns], cwd=ROOT,
+                         capture_output=True, text=True)
     files = out.stdout.split()
     assert out.returncode == 0 and files, out.stderr
     return files
 
 
 def test_readme_tables_are_the_committed_results():
-    """Each README block between <!-- results:NAME --> markers is results/NAME.json rendered, so a number typed
-    by hand fails; and the README quotes a table for each environment."""
+    """Each README block between <!-- results:NAME --> markers is results/NAME.json rendered, so a
+    number typed by hand fails; and the README quotes a table for each environment."""
     blocks = results.readme_blocks(open(os.path.join(ROOT, "README.md")).read())
     assert {"toy_main", "airpods_main", "reproduces"} <= set(blocks), sorted(blocks)
     for name, body in blocks.items():
-        assert body == results.render_block(name), f"README block {name} differs from results/{name}.json"
+        assert body == results.render_block(name), (
+            f"README block {name} differs from results/{name}.json")
     docs = open(os.path.join(ROOT, "docs", "results.md")).read()
     for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
         res = results.load(os.path.basename(path)[:-len(".json")])
-        assert results.render(res) in docs, f"docs/results.md is stale for {path} (python -m tools.results)"
+        assert results.render(res) in docs, (
+            f"docs/results.md is stale for {path} (python -m tools.results)")
         assert res["command"].startswith(("python ", "OMP_NUM_THREADS"))
         assert re.fullmatch(r"[0-9a-f]{40}", res["commit"]), res["commit"]
 
 
 def test_tables_are_printed_from_their_numbers():
-    """A table's text is what the pipeline prints from its numbers: a seed summary's Overall column and paired
-    table follow from its per-seed results (reports.summarize_seeds), a single run's rows from its results."""
+    """A table's text is what the pipeline prints from its numbers: a seed summary's Overall column
+    and paired table follow from its per-seed results (reports.summarize_seeds), a single run's rows
+    from its results."""
     import numpy as np
 
     from reports import paired_table
     checked = 0
     for path in glob.glob(os.path.join(ROOT, "results", "*.json")):
         res = results.load(os.path.basename(path)[:-len(".json")])
-        if res["data"] is None:                                  # a printout (a benchmark), not a table
+        if res["data"] is None:  # a printout (a benchmark), not a table
             continue
-        if "seeds" not in res["data"]:       # one run: results.json {row: results}, disturbance.json {family: ...}
+        # one run: results.json {row: results}, disturbance.json {family: ...}
+        if "seeds" not in res["data"]:
             for name, r in res["data"].items():
                 if "success" in r:
                     row = f"| {name} |"
-                    assert row in res["text"] and f"| {100 * r['success']:.0f}% |" in res["text"], (path, name)
+                    assert (row in res["text"]
+                            and f"| {100 * r['success']:.0f}% |" in res["text"]), (path, name)
                 else:
                     for cell in r.values():
-                        assert f"({cell['n_recovered']}/{cell['n_fired']})" in res["text"] or not cell["n_fired"], path
+                        assert (f"({cell['n_recovered']}/{cell['n_fired']})" in res["text"]
+                                or not cell["n_fired"]), path
             checked += 1
             continue
         per_seed, seeds = res["data"]["results"], res["data"]["seeds"]
@@ -63,12 +71,14 @@ def test_tables_are_printed_from_their_numbers():
         for name in per_seed[0]:
             x = 100 * np.array([r[name]["success"] for r in per_seed])
             sd = x.std(ddof=1) if len(x) > 1 else 0.0
-            assert f"| {name} |" in res["text"] and f"{x.mean():.0f} ± {sd:.0f}%" in res["text"], (path, name)
+            assert (f"| {name} |" in res["text"]
+                    and f"{x.mean():.0f} ± {sd:.0f}%" in res["text"]), (path, name)
         checked += 1
     assert checked >= 2
 
 
-HISTORY = re.compile(r"\bsessions? [0-9]|\bissues? #?[0-9]|\bissue #[0-9]|" + "AIRPODS" + "_NOTES", re.I)
+HISTORY = re.compile(r"\bsessions? [0-9]|\bissues? #?[0-9]|\bissue #[0-9]|"
+                     + "AIRPODS" + "_NOTES", re.I)
 HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
 
 
@@ -78,7 +88,8 @@ def test_no_file_names_a_work_period_or_an_issue():
     assert not hits, "\n".join(hits[:10])
     # commit hashes only in the generated provenance lines
     prose = results.BLOCK.sub("", open(os.path.join(ROOT, "README.md")).read())
-    prose = re.sub(r"(?m)^Printed by `.*$", "", open(os.path.join(ROOT, "docs", "results.md")).read()) + prose
+    prose = re.sub(r"(?m)^Printed by `.*$", "",
+                   open(os.path.join(ROOT, "docs", "results.md")).read()) + prose
     for path in tracked("docs/*.md"):
         if not path.endswith("results.md"):
             prose += open(os.path.join(ROOT, path)).read()
@@ -87,24 +98,29 @@ def test_no_file_names_a_work_period_or_an_issue():
 
 @pytest.mark.slow
 def test_the_toy_runs_without_mujoco(tmp_path):
-    """python train.py --env toy with MuJoCo unimportable: a tiny run trains and evaluates, and never imports it."""
+    """python train.py --env toy with MuJoCo unimportable: a tiny run trains and evaluates, and
+    never imports it."""
     code = ("import sys; sys.modules['mujoco'] = None; sys.argv = ['train.py']; import train; "
-            "res = train.main(['--env', 'toy', '--n-off', '6', '--n-on', '4', '--n-sync', '2', '--n-warmup', '2', "
-            "'--n-demos', '6', '--eval-episodes', '2', '--sarm-steps', '5', '--log-every', '2', "
-            "'--rollout-every', '2', '--rollout-episodes', '1', '--batch-size', '8', '--no-plots', "
-            "'--run-dir', sys.argv[0] + '_run']); "
+            "res = train.main(['--env', 'toy', '--n-off', '6', '--n-on', '4', '--n-sync', '2', "
+            "'--n-warmup', '2', '--n-demos', '6', '--eval-episodes', '2', '--sarm-steps', '5', "
+            "'--log-every', '2', '--rollout-every', '2', '--rollout-episodes', '1', "
+            "'--batch-size', '8', '--no-plots', '--run-dir', sys.argv[0] + '_run']); "
             "assert list(res) == ['BC', 'FlowDPG (offline)', 'FlowDPG (+online)'], res; "
-            "assert 'mujoco' not in {m for m in sys.modules if sys.modules[m] is not None}; print('ok')")
+            "assert 'mujoco' not in {m for m in sys.modules if sys.modules[m] is not None}; "
+            "print('ok')")
     code = code.replace("sys.argv[0] + '_run'", repr(str(tmp_path / "run")))
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
-    blocked = subprocess.run([sys.executable, "-c", "import sys; sys.modules['mujoco'] = None; import airpods_env"],
+    blocked = subprocess.run([sys.executable, "-c",
+                              "import sys; sys.modules['mujoco'] = None; import airpods_env"],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert blocked.returncode != 0 and "mujoco" in blocked.stderr        # the block itself works
 
 
 def imports_of(path, local):
-    """The local modules a file imports at its top level (not inside functions: those are lazy on purpose)."""
+    """The local modules a file imports at its top level (not inside functions: those are lazy on
+    purpose)."""
     tree = ast.parse(open(path).read())
     names = set()
     for node in tree.body:
@@ -116,8 +132,8 @@ def imports_of(path, local):
 
 
 def test_import_graph_runs_one_way():
-    """The pipeline's top-level imports form no cycle, nothing in the pipeline imports tools/, and the tools
-    import pipeline modules only, never each other."""
+    """The pipeline's top-level imports form no cycle, nothing in the pipeline imports tools/, and
+    the tools import pipeline modules only, never each other."""
     top = {os.path.basename(p)[:-3]: p for p in glob.glob(os.path.join(ROOT, "*.py"))}
     graph = {name: imports_of(path, set(top) | {"tools"}) for name, path in top.items()}
     assert all("tools" not in deps for deps in graph.values()), graph
@@ -133,7 +149,8 @@ def test_import_graph_runs_one_way():
     for n in graph:
         if n not in state:
             visit(n, [])
-    tools = {os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "tools", "*.py"))} - {"__init__"}
+    tools = ({os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "tools", "*.py"))}
+             - {"__init__"})
     for t in tools:
         text = open(os.path.join(ROOT, "tools", f"{t}.py")).read()
         assert not re.search(r"^\s*(from tools|import tools|from \.)", text, re.M), t
@@ -142,8 +159,9 @@ def test_import_graph_runs_one_way():
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(ROOT, ".git")), reason="not a git checkout")
 def test_results_record_the_full_commit_and_refuse_an_unknown_one():
-    """tools.results keeps the full 40-digit hash whatever form --commit takes, and refuses a commit the
-    repository does not hold, so a recorded table always names a commit a reader can check out."""
+    """tools.results keeps the full 40-digit hash whatever form --commit takes, and refuses a commit
+    the repository does not hold, so a recorded table always names a commit a reader can check
+    out."""
     head = results.full_commit()
     assert re.fullmatch(r"[0-9a-f]{40}", head)
     assert results.full_commit(head[:7]) == head
@@ -154,12 +172,13 @@ def test_results_record_the_full_commit_and_refuse_an_unknown_one():
 FOREIGN_FLAGS = {"--help",                               # argparse's own
                  "--standalone", "--nproc_per_node",     # torchrun's
                  "--verify", "--quiet",                  # git rev-parse's (tools/results.py)
-                 "--flag", "--no-flag"}                  # config.setting's docstring: the pattern, not a flag
+                 "--flag", "--no-flag"}                  # config.setting's docstring:
+                                                         # the pattern, not a flag
 
 
 def defined_flags():
-    """Every flag the project's command lines define: Config's generated ones (booleans also --no-X) and each
-    literal add_argument("--x", ...) in the top-level modules and tools/."""
+    """Every flag the project's command lines define: Config's generated ones (booleans also --no-X)
+    and each literal add_argument("--x", ...) in the top-level modules and tools/."""
     from config import Config, flag_of
     out = set()
     for f in Config.__dataclass_fields__.values():
@@ -171,16 +190,19 @@ def defined_flags():
             continue
         for node in ast.walk(ast.parse(open(os.path.join(ROOT, path)).read())):
             if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument":
-                names = [a.value for a in node.args if isinstance(a, ast.Constant) and str(a.value).startswith("--")]
+                names = [a.value for a in node.args
+                         if isinstance(a, ast.Constant) and str(a.value).startswith("--")]
                 out.update(names)
-                if any(getattr(k.value, "attr", "") == "BooleanOptionalAction" for k in node.keywords):
+                if any(getattr(k.value, "attr", "") == "BooleanOptionalAction"
+                       for k in node.keywords):
                     out.update("--no-" + n[2:] for n in names)
     return out
 
 
 def test_every_flag_named_in_a_message_or_docstring_exists():
-    """A string in the code (a message, a docstring, a usage line) that names --some-flag names one that a command
-    line of the project defines (train.py, evaluate.py, tables.py, airpods_demos.py, tools/)."""
+    """A string in the code (a message, a docstring, a usage line) that names --some-flag names one
+    that a command line of the project defines (train.py, evaluate.py, tables.py, airpods_demos.py,
+    tools/)."""
     known, named = defined_flags() | FOREIGN_FLAGS, {}
     for path in tracked("*.py"):
         if path.startswith("tests/"):

@@ -1,4 +1,5 @@
-"""sarm.py (stage accuracy, Eq. chunkreward term by term) and dit.py (shapes, zero init, seeded sampler)."""
+"""sarm.py (stage accuracy, Eq. chunkreward term by term) and dit.py (shapes, zero init, seeded
+sampler)."""
 import numpy as np
 import pytest
 import torch
@@ -33,11 +34,13 @@ def test_chunk_reward_term_by_term_and_switches():
     np.testing.assert_allclose(t["stage"], [1.0, 0.0, 1.0])
     np.testing.assert_allclose(t["terminal"], [0.0, -1.0, 5.0])
     np.testing.assert_allclose(r, [1.2, -1.1, 6.1], rtol=1e-6)
-    for switch, term in (("use_progress", "progress"), ("use_stage", "stage"), ("use_terminal", "terminal")):
+    for switch, term in (("use_progress", "progress"), ("use_stage", "stage"),
+                         ("use_terminal", "terminal")):
         r2, t2 = chunk_reward(phi_t, phi_tH, z_t, z_tH, succ, fail, RewardConfig(**{switch: False}))
         np.testing.assert_allclose(t2[term], 0.0)
         np.testing.assert_allclose(r2, r - t[term], rtol=1e-6)
-    r3, _ = chunk_reward(phi_t, phi_tH, z_t, z_tH, succ, fail, RewardConfig(beta_stage=2.5, r_success=7, r_fail=-3))
+    r3, _ = chunk_reward(phi_t, phi_tH, z_t, z_tH, succ, fail,
+                         RewardConfig(beta_stage=2.5, r_success=7, r_fail=-3))
     np.testing.assert_allclose(r3, [0.2 + 2.5, -0.1 - 3, 0.1 + 2.5 + 7], rtol=1e-6)
     with pytest.raises(ValueError, match="same shape"):
         chunk_reward(phi_t, phi_tH[:2], z_t, z_tH, succ, fail, cfg)
@@ -52,24 +55,27 @@ def test_dit_shapes_and_zero_output_at_init():
     out = v(x, t, s)
     assert out.shape == (5, 6, 3)
     assert torch.count_nonzero(out) == 0
-    out.sum().backward()                                   # the zero-init output layer still gets a gradient
+    out.sum().backward()  # the zero-init output layer still gets a gradient
     assert v.final.linear.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="divisible"):
         DiTConfig(dim=30, heads=4)
 
 
 def test_dit_output_depends_on_t_and_on_s():
-    """With the zero-initialised layers (adaLN-Zero and the output projection) moved off zero, v changes when t
-    alone changes and when s alone changes, in every sample, through the blocks as well as the final layer."""
+    """With the zero-initialised layers (adaLN-Zero and the output projection) moved off zero, v
+    changes when t alone changes and when s alone changes, in every sample, through the blocks as
+    well as the final layer."""
     torch.manual_seed(3)
     v = VelocityField(CFG)
-    zero_init = [*(b.adaLN_modulation[-1] for b in v.blocks), v.final.adaLN_modulation[-1], v.final.linear]
+    zero_init = [*(b.adaLN_modulation[-1] for b in v.blocks), v.final.adaLN_modulation[-1],
+                 v.final.linear]
     with torch.no_grad():
         for m in zero_init:
             for p in m.parameters():
                 p.normal_(0.0, 0.2)
     g = torch.Generator().manual_seed(0)
-    x, s, s2 = torch.randn(5, 6, 3, generator=g), torch.randn(5, 4, generator=g), torch.randn(5, 4, generator=g)
+    x, s, s2 = (torch.randn(5, 6, 3, generator=g), torch.randn(5, 4, generator=g),
+                torch.randn(5, 4, generator=g))
     t, t2 = torch.full((5,), 0.2), torch.full((5,), 0.7)
     with torch.no_grad():
         out = v(x, t, s)
