@@ -1,14 +1,15 @@
-"""Throughput of airpods_env.AirPodsEnv: env steps/s (controller + Python + physics) next to raw mj_step/s on
-the same scene, the same states and the same number of substeps.
+"""Throughput of airpods_env.AirPodsEnv: env steps/s (controller + Python + physics) next to raw
+mj_step/s on the same scene, the same states and the same number of substeps.
 
     OMP_NUM_THREADS=1 python -m tools.bench_airpods_env [--repeats 5] [--seed 0] [--pixels]
 
-Method: one noise-off scripted demonstration (seed) is rolled out once to record its actions and, just before
-every physics call, the full simulation state (mj_getState, mjSTATE_INTEGRATION: qpos, qvel, act, ctrl,
-eq_active, applied forces, warm start). Then, per repeat:
-  env:  reset(seed) and replay the recorded actions through env.step (IK, grasp logic, stage detector,
-        observation, SUBSTEPS mj_step calls);
-  raw:  for each recorded state, mj_setState (not timed) then mujoco.mj_step(m, d, nstep=SUBSTEPS) (timed).
+Method: one noise-off scripted demonstration (seed) is rolled out once to record its actions and,
+just before every physics call, the full simulation state (mj_getState, mjSTATE_INTEGRATION: qpos,
+qvel, act, ctrl, eq_active, applied forces, warm start). Then, per repeat:
+  env:  reset(seed) and replay the recorded actions through env.step (IK, grasp logic, stage
+        detector, observation, SUBSTEPS mj_step calls);
+  raw:  for each recorded state, mj_setState (not timed) then mujoco.mj_step(m, d, nstep=SUBSTEPS)
+        (timed).
 Reported: medians over repeats; overhead = env time per step / raw physics time per step - 1.
 """
 import argparse
@@ -27,7 +28,8 @@ import airpods_scripted as S
 
 
 def record(env: E.AirPodsEnv, seed: int):
-    """Actions of one noise-off demo, and the sim state right before each env step's physics call."""
+    """Actions of one noise-off demo, and the sim state right before each env step's physics
+    call."""
     r = S.run_demo(env, seed, S.DemoNoise.off(), record=True)
     actions = r["actions"]
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -73,10 +75,12 @@ def time_raw(env, states, spec):
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--pixels", action="store_true", help="also time obs_mode='pixels' (3 cameras, 96x96)")
+    p.add_argument("--pixels", action="store_true",
+                   help="also time obs_mode='pixels' (3 cameras, 96x96)")
     args = p.parse_args()
     env = E.AirPodsEnv()
     actions, states, spec, r = record(env, args.seed)
@@ -89,12 +93,14 @@ def main():
         phys_in_env.append(tp)
         raw_t.append(time_raw(env, states, spec))
     te, tp, tr = (float(np.median(x)) for x in (env_t, phys_in_env, raw_t))
-    print(f"scene: nq={env.model.nq} nv={env.model.nv} ngeom={env.model.ngeom}; dt={E.PHYSICS_DT}s, "
-          f"{E.SUBSTEPS} substeps per env step ({E.CONTROL_HZ} Hz); episode: {T} steps, success={r['success']}")
-    print(f"medians over {args.repeats} repeats (OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}):")
+    print(f"scene: nq={env.model.nq} nv={env.model.nv} ngeom={env.model.ngeom}; "
+          f"dt={E.PHYSICS_DT}s, {E.SUBSTEPS} substeps per env step ({E.CONTROL_HZ} Hz); "
+          f"episode: {T} steps, success={r['success']}")
+    print(f"medians over {args.repeats} repeats "
+          f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}):")
     print(f"  env.step            : {T / te:8.1f} env steps/s   ({1e3 * te / T:.3f} ms/step)")
-    print(f"  raw mj_step (nstep={E.SUBSTEPS}): {T / tr:8.1f} steps/s       ({1e3 * tr / T:.3f} ms/step) "
-          f"= {T * E.SUBSTEPS / tr:.0f} mj_step/s")
+    print(f"  raw mj_step (nstep={E.SUBSTEPS}): {T / tr:8.1f} steps/s       "
+          f"({1e3 * tr / T:.3f} ms/step) = {T * E.SUBSTEPS / tr:.0f} mj_step/s")
     print(f"  physics inside env.step: {1e3 * tp / T:.3f} ms/step")
     print(f"  overhead (controller + Python) vs raw physics: {100 * (te / tr - 1):.1f}%  "
           f"(vs physics measured inside env.step: {100 * (te / tp - 1):.1f}%)")

@@ -1,10 +1,13 @@
-"""Benchmark (not a test): time and memory of one learner update: the actor's (FlowDPG vs BPTT-DPG vs
-adjoint-DPG vs BC) and the critics'.
+"""Benchmark (not a test): the time and memory of one learner update, by method and critic.
+
+The actor's update (FlowDPG vs BPTT-DPG vs adjoint-DPG vs BC) and the critics'.
 
     python -m tools.bench_updates                              # CPU-sized DiT, T = 4, 12, 32
-    python -m tools.bench_updates --preset paper --device cuda --steps 12    # the paper's sizes on a GPU
-    python -m tools.bench_updates --preset paper --device cpu --steps 12 --repeats 1 --batch 8   # the same on CPU,
-                                                                                                 # small batch
+    python -m tools.bench_updates --preset paper --device cuda --steps 12
+                                                               # the paper's sizes on a GPU
+    python -m tools.bench_updates --preset paper --device cpu --steps 12 --repeats 1 --batch 8
+                                                               # the same on CPU,
+                                                               # small batch
 
 One actor update = forward, backward and AdamW step of the actor, on the same DiT, critic and batch.
   bc       flow-matching BC (lambda = 0, no critic)
@@ -14,9 +17,9 @@ One actor update = forward, backward and AdamW step of the actor, on the same Di
   critic   one IQL update of the twin critics and V (Eqs. vloss, qloss), AdamW step and EMA targets;
            it does not depend on T and is the same for every actor method
 Time: median over --repeats, the methods interleaved so that machine noise hits them alike.
-Memory: on CUDA, peak allocated bytes during the update; on CPU, the peak bytes of tensors autograd holds
-for backward at one time (the activation memory that grows with T), since CPU peak RSS is not attributable
-to one call.
+Memory: on CUDA, peak allocated bytes during the update; on CPU, the peak bytes of tensors autograd
+holds for backward at one time (the activation memory that grows with T), since CPU peak RSS is not
+attributable to one call.
 """
 import argparse
 import statistics
@@ -28,8 +31,10 @@ from dit import DiTConfig, VelocityField
 from flowdpg import FlowDPGConfig, add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss
 from iql import CriticObjective, IQLConfig, ValueHead, update_targets
 
-PRESETS = {"cpu": dict(dim=256, depth=4, heads=8, horizon=16, action_dim=14, state_dim=64, batch=64),
-           "paper": dict(dim=1024, depth=14, heads=16, horizon=30, action_dim=14, state_dim=1024, batch=256)}
+PRESETS = {"cpu": dict(dim=256, depth=4, heads=8, horizon=16, action_dim=14, state_dim=64,
+                       batch=64),
+           "paper": dict(dim=1024, depth=14, heads=16, horizon=30, action_dim=14, state_dim=1024,
+                         batch=256)}
 
 
 class Saved:
@@ -45,8 +50,9 @@ class Saved:
 
 
 class SavedBytes:
-    """Peak bytes of tensors that autograd holds for backward at one time (a tensor saved twice, or a saved
-    view of a parameter, is counted each time): the activation memory that BPTT grows with T."""
+    """Peak bytes of tensors that autograd holds for backward at one time (a tensor saved twice, or
+    a saved view of a parameter, is counted each time): the activation memory that BPTT grows
+    with T."""
 
     def __init__(self):
         self.now = self.peak = 0
@@ -63,7 +69,7 @@ class SavedBytes:
 
 def one_update(method, v, opt, head, s, x1, T, cfg, critic=None):
     q_fn = lambda s, a: head.q_min(s, a)
-    if method == "critic":                               # critic = (CriticObjective, its optimiser, batch)
+    if method == "critic":  # critic = (CriticObjective, its optimiser, batch)
         obj, opt_c, batch = critic
         opt_c.zero_grad(set_to_none=True)
         lv, lq = obj(s, x1, batch["r"], batch["s_next"], batch["done"])
@@ -118,14 +124,18 @@ def main():
         p.error("--repeats and every --steps value must be positive, --batch at least 2")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         p.error("CUDA requested but not available")
-    dev, P = torch.device(args.device), dict(PRESETS[args.preset], **({"batch": args.batch} if args.batch else {}))
+    dev, P = torch.device(args.device), dict(PRESETS[args.preset],
+                                             **({"batch": args.batch} if args.batch else {}))
     torch.manual_seed(0)
     v = VelocityField(DiTConfig(P["horizon"], P["action_dim"], P["state_dim"], P["dim"], P["depth"],
                                 P["heads"])).to(dev)
-    head = ValueHead(P["state_dim"], P["horizon"] * P["action_dim"], IQLConfig()).to(dev)   # the paper's 3x512
+    # the paper's 3x512
+    head = ValueHead(P["state_dim"], P["horizon"] * P["action_dim"], IQLConfig()).to(dev)
     opt = torch.optim.AdamW(v.parameters(), lr=1e-4)
-    opt_c = torch.optim.AdamW([*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()], lr=1e-4)
-    batch = {"r": torch.randn(P["batch"], device=dev), "s_next": torch.randn(P["batch"], P["state_dim"], device=dev),
+    opt_c = torch.optim.AdamW([*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()],
+                              lr=1e-4)
+    batch = {"r": torch.randn(P["batch"], device=dev),
+             "s_next": torch.randn(P["batch"], P["state_dim"], device=dev),
              "done": torch.zeros(P["batch"], device=dev)}
     critic = (CriticObjective(head, 0.7, 0.99, P["horizon"]), opt_c, batch)
     s = torch.randn(P["batch"], P["state_dim"], device=dev)
@@ -135,8 +145,9 @@ def main():
     n_crit = sum(p.numel() for p in opt_c.param_groups[0]["params"])
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU"
     print(f"device {dev} ({name}), torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"DiT {P['depth']}x{P['heads']}x{P['dim']} ({n_par / 1e6:.1f} M params), critics + V {n_crit / 1e6:.1f} M, "
-          f"batch {P['batch']}, H {P['horizon']}, A {P['action_dim']}, median of {args.repeats}")
+          f"DiT {P['depth']}x{P['heads']}x{P['dim']} ({n_par / 1e6:.1f} M params), "
+          f"critics + V {n_crit / 1e6:.1f} M, batch {P['batch']}, H {P['horizon']}, "
+          f"A {P['action_dim']}, median of {args.repeats}")
     mem_name = "peak CUDA MB" if dev.type == "cuda" else "saved-for-backward MB"
     print(f"{'T':>3} {'method':>8} {'ms':>9} {'x BC':>6} {mem_name:>22} {'x BC':>6}")
     for T in args.steps:
@@ -151,11 +162,12 @@ def main():
         med = {m: statistics.median(ts) for m, ts in times.items()}
         ref = "bc" if "bc" in med else args.methods[0]
         if "bptt" in med and "flowdpg" in med:
-            print(f"T = {T}: BPTT-DPG / FlowDPG actor update: time x{med['bptt'] / med['flowdpg']:.2f}, "
+            print(f"T = {T}: BPTT-DPG / FlowDPG actor update: "
+                  f"time x{med['bptt'] / med['flowdpg']:.2f}, "
                   f"memory x{mems['bptt'] / max(mems['flowdpg'], 1):.2f}")
         for m in args.methods:
-            print(f"{T:>3} {m:>8} {1e3 * med[m]:>9.1f} {med[m] / med[ref]:>6.2f} {mems[m] / 2**20:>22.1f} "
-                  f"{mems[m] / max(mems[ref], 1):>6.2f}")
+            print(f"{T:>3} {m:>8} {1e3 * med[m]:>9.1f} {med[m] / med[ref]:>6.2f} "
+                  f"{mems[m] / 2**20:>22.1f} {mems[m] / max(mems[ref], 1):>6.2f}")
 
 
 if __name__ == "__main__":

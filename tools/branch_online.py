@@ -1,14 +1,16 @@
 """Branch a finished run's online phase: the same offline phases, another online setting.
 
-    python -m tools.branch_online runs/SRC runs/DST --set online_execute=0 [--set online_ratio=0 ...]
+    python -m tools.branch_online runs/SRC runs/DST --set online_execute=0
+        [--set online_ratio=0 ...]
 
-It copies SRC's offline phases (their checkpoints ckpt_<method>_offline.pt, their policies with their saved
-evaluations, and their lines of metrics.jsonl) into DST, writes SRC's config with the given settings changed,
-and runs train.py --resume --no-plots in DST.  The offline phases are not trained again: the table reports their
-saved evaluations.  SARM is trained again from the run's seed, which gives the same model.  The online phase
-then starts from the offline checkpoint, with its weights, its random state and the new setting, and is
-evaluated on the run's evaluation seeds.  Only the settings that the offline phases do not read may change
-(ONLINE_FIELDS), so a lever of the online phase costs the online phase alone, paired with SRC's offline policy.
+It copies SRC's offline phases (their checkpoints ckpt_<method>_offline.pt, their policies with
+their saved evaluations, and their lines of metrics.jsonl) into DST, writes SRC's config with the
+given settings changed, and runs train.py --resume --no-plots in DST.  The offline phases are not
+trained again: the table reports their saved evaluations.  SARM is trained again from the run's
+seed, which gives the same model.  The online phase then starts from the offline checkpoint, with
+its weights, its random state and the new setting, and is evaluated on the run's evaluation seeds.
+Only the settings that the offline phases do not read may change (ONLINE_FIELDS), so a lever of the
+online phase costs the online phase alone, paired with SRC's offline policy.
 """
 import argparse
 import dataclasses
@@ -21,9 +23,10 @@ import sys
 from config import Config
 from train import run_one
 
-ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explore_sigma", "online_bc_rows",
-                 "online_episodes", "updates_per_chunk", "eval_every", "curve_episodes", "n_sync", "rollout_every",
-                 "rollout_episodes", "rollout_workers", "async_rollouts", "critic_warmup_on", "online_lr_scale",
+ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explore_sigma",
+                 "online_bc_rows", "online_episodes", "updates_per_chunk", "eval_every",
+                 "curve_episodes", "n_sync", "rollout_every", "rollout_episodes", "rollout_workers",
+                 "async_rollouts", "critic_warmup_on", "online_lr_scale",
                  "freeze_state_embed_online", "disturbance_trials")
 
 
@@ -36,27 +39,32 @@ def parse_value(field, text):
     try:
         return field.type(text)
     except ValueError:
-        raise ValueError(f"--set {field.name}: expected {field.type.__name__}, got {text!r}") from None
+        raise ValueError(f"--set {field.name}: expected {field.type.__name__}, "
+                         f"got {text!r}") from None
 
 
 def branch(src, dst, sets):
-    """Make dst from src's offline phases with the settings `sets` ({name: text}) changed; return its Config."""
+    """Make dst from src's offline phases with the settings `sets` ({name: text}) changed; return
+    its Config."""
     fields = {f.name: f for f in dataclasses.fields(Config)}
     bad = [k for k in sets if k not in ONLINE_FIELDS]
     if bad:
-        raise ValueError(f"--set {bad[0]}: only the online phase's settings may change ({', '.join(ONLINE_FIELDS)})")
+        raise ValueError(f"--set {bad[0]}: only the online phase's settings may change "
+                         f"({', '.join(ONLINE_FIELDS)})")
     path = os.path.join(src, "config.json")
     if not os.path.exists(path):
         raise ValueError(f"{src}: no config.json, not a run folder")
     offline = sorted(glob.glob(os.path.join(src, "ckpt_*_offline.pt")))
     if not offline or not all(os.path.exists(p.replace("ckpt_", "policy_")) for p in offline):
-        raise ValueError(f"{src}: its offline phases have not all finished (ckpt_*_offline.pt with its policy)")
+        raise ValueError(f"{src}: its offline phases have not all finished "
+                         f"(ckpt_*_offline.pt with its policy)")
     if os.path.exists(dst) and os.listdir(dst):
         raise ValueError(f"{dst} already exists and is not empty: pass a new folder")
     saved = json.load(open(path))
-    cfg = Config(**{k: v for k, v in saved.items() if k in fields})        # older runs: the newer fields' defaults
-    cfg = dataclasses.replace(cfg, **{k: parse_value(fields[k], v) for k, v in sets.items()}, run_dir=dst,
-                              resume=True, plots=False).validate()
+    # older runs: the newer fields' defaults
+    cfg = Config(**{k: v for k, v in saved.items() if k in fields})
+    cfg = dataclasses.replace(cfg, **{k: parse_value(fields[k], v) for k, v in sets.items()},
+                              run_dir=dst, resume=True, plots=False).validate()
     if cfg.n_on == 0 and cfg.online_episodes == 0:
         raise ValueError("the branch has no online phase (n_on 0)")
     os.makedirs(dst, exist_ok=True)
@@ -77,7 +85,8 @@ def main(argv=None):
     p.add_argument("src", help="a run folder whose offline phases have finished")
     p.add_argument("dst", help="the new run folder")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="an online-phase setting, by its Config name (e.g. online_execute=0); repeatable")
+                   help="an online-phase setting, by its Config name (e.g. online_execute=0); "
+                        "repeatable")
     args = p.parse_args(argv)
     sets = {}
     for item in args.set:
