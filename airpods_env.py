@@ -1,29 +1,35 @@
 """Dual-arm AirPods assembly in MuJoCo (paper Sec. 4, Fig. 1 `fig:task_overview`).
 
-Two 7-DoF Franka-like arms with parallel-jaw grippers assemble a charging case: the LEFT arm grasps and holds
-the case, the RIGHT arm opens the lid, picks each pod from the tray and inserts it into its pocket, closes the
-lid, then the LEFT arm places the case on the pad. Eight stages, in the order of Table `tab:main_airpods`:
+Two 7-DoF Franka-like arms with parallel-jaw grippers assemble a charging case: the LEFT arm grasps
+and holds the case, the RIGHT arm opens the lid, picks each pod from the tray and inserts it into
+its pocket, closes the lid, then the LEFT arm places the case on the pad. Eight stages, in the order
+of Table `tab:main_airpods`:
 
     1 grasp case   2 open case   3 grasp R pod   4 insert R pod
     5 grasp L pod  6 insert L pod  7 close case  8 place case
 
 - Action (10,) in [-1, 1], per arm [dx, dy, dz, dyaw, gripper]: end-effector delta targets through
-  damped-least-squares IK to joint position servos, at CONTROL_HZ = 10 Hz (SUBSTEPS mj_step calls a step).
-  Out-of-range entries are clipped (info["action_clipped"]); NaN/inf or a wrong shape is a one-line ValueError.
+  damped-least-squares IK to joint position servos, at CONTROL_HZ = 10 Hz (SUBSTEPS mj_step calls a
+  step). Out-of-range entries are clipped (info["action_clipped"]); NaN/inf or a wrong shape is a
+  one-line ValueError.
 - Observation: the state (48,) float32 (OBS_LAYOUT; the stage is not in it), "relative" (97,) with
   `relative_features`, or "pixels" (a dict of proprio and three cameras).
-- info["stage"] 0..8 from the privileged detector `detect_stage`, info["stage_flags"] and info["stage_reached"]
-  (8,) bools, info["success"]; success terminates, max_steps (600) truncates, reward = stage - previous stage.
-- `Task` / TASKS: "standard" (1.5 mm pocket clearance) and "easy" (5 mm, wider grasp radii, half the reset
-  randomisation), the task of train.py's CPU preset. AirPodsEnv(disturbance=...) adds one of DISTURBANCES
-  (Table `tab:q2_disturbance`). An unstable simulation sets info["unstable"] and terminates.
-- Gymnasium: importing this module registers `flowdpg/AirPods-v0` and `flowdpg/AirPodsEasy-v0`; render_mode
-  "rgb_array". MUJOCO_GL defaults to egl, read by mujoco at import: import this module first.
+- info["stage"] 0..8 from the privileged detector `detect_stage`, info["stage_flags"] and
+  info["stage_reached"] (8,) bools, info["success"]; success terminates, max_steps (600) truncates,
+  reward = stage - previous stage.
+- `Task` / TASKS: "standard" (1.5 mm pocket clearance) and "easy" (5 mm, wider grasp radii, half the
+  reset randomisation), the task of train.py's CPU preset. AirPodsEnv(disturbance=...) adds one of
+  DISTURBANCES (Table `tab:q2_disturbance`). An unstable simulation sets info["unstable"] and
+  terminates.
+- Gymnasium: importing this module registers `flowdpg/AirPods-v0` and `flowdpg/AirPodsEasy-v0`;
+  render_mode "rgb_array". MUJOCO_GL defaults to egl, read by mujoco at import: import this module
+  first.
 
-The scene is an MJCF string built here (`build_mjcf`); nothing is downloaded. docs/airpods_env.md gives the
-control choice, the tolerances, the grasp model (weld equalities, stated as a simplification), the reset
-randomisation, each stage's condition, the disturbances, the instability rule and rendering. The scripted
-demonstrator, datasets, media and the command line are in airpods_scripted.py and airpods_demos.py.
+The scene is an MJCF string built here (`build_mjcf`); nothing is downloaded. docs/airpods_env.md
+gives the control choice, the tolerances, the grasp model (weld equalities, stated as a
+simplification), the reset randomisation, each stage's condition, the disturbances, the instability
+rule and rendering. The scripted demonstrator, datasets, media and the command line are in
+airpods_scripted.py and airpods_demos.py.
 """
 from __future__ import annotations
 
@@ -39,9 +45,9 @@ import mujoco
 import numpy as np
 from gymnasium.spaces import Box, Dict
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Constants (all SI units: m, rad, s, kg)
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 CONTROL_HZ = 10
 PHYSICS_DT = 0.002
 SUBSTEPS = int(round(1.0 / (CONTROL_HZ * PHYSICS_DT)))  # 50
@@ -64,7 +70,7 @@ CASE_FLOOR = 0.008  # pocket floor height in the case frame
 SLOT_X = {"R": 0.035, "L": 0.0}  # pocket centres along the case x axis
 CASE_GRASP_X = -0.045
 LID_T = 0.003  # lid half thickness
-HINGE = (0.0, CASE_Y, CASE_H)  # lid hinge line in the case frame (front edge, away from the right arm)
+HINGE = (0.0, CASE_Y, CASE_H)  # lid hinge in the case frame (front edge, away from the right arm)
 TAB = (0.02, -(2 * CASE_Y + 0.006), LID_T)  # tab point in the lid frame; the lid opens about -x
 LID_RANGE = (0.0, 1.92)
 LID_OPEN_GOAL = 1.75
@@ -85,9 +91,10 @@ OBJECTS = ("case", "pod_R", "pod_L", "lid")
 
 @dataclass(frozen=True)
 class Task:
-    """Task difficulty: the pocket clearance, the grasp capture radius (times GRASP_RADIUS) and the reset
-    randomisation. TASKS["standard"] is the task of the module docstring (docs/airpods_env.md); TASKS["easy"] is
-    the variant the CPU training preset of train.py uses (why: docs/experiments.md)."""
+    """Task difficulty: the pocket clearance, the grasp capture radius (times GRASP_RADIUS) and the
+    reset randomisation. TASKS["standard"] is the task of the module docstring
+    (docs/airpods_env.md); TASKS["easy"] is the variant the CPU training preset of train.py uses
+    (why: docs/experiments.md)."""
     clearance: float = CLEARANCE        # m per side, pocket vs pod
     grasp_radius_scale: float = 1.0
     case_rand_xy: float = CASE_RAND_XY  # m, +- uniform
@@ -97,8 +104,8 @@ class Task:
 
 
 TASKS = {"standard": Task(),
-         "easy": Task(clearance=0.005, grasp_radius_scale=2.0, case_rand_xy=0.01, case_rand_yaw=0.12,
-                      pod_rand_xy=0.005, pod_rand_yaw=0.12)}
+         "easy": Task(clearance=0.005, grasp_radius_scale=2.0, case_rand_xy=0.01,
+                      case_rand_yaw=0.12, pod_rand_xy=0.005, pod_rand_yaw=0.12)}
 
 
 def get_task(task) -> Task:
@@ -109,19 +116,21 @@ def get_task(task) -> Task:
     return TASKS[task]
 GRASP_RADIUS = {"case": 0.015, "pod_R": 0.012, "pod_L": 0.012, "lid": 0.012}
 GRASP_YAW_TOL = np.deg2rad(25.0)
-HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2, None: 0.0}
+HELD_HALF_WIDTH = {"case": CASE_Y, "pod_R": POD_HALF[1], "pod_L": POD_HALF[1], "lid": TAB[2] * 2,
+                   None: 0.0}
 FINGER_OPEN = 0.04
 UNSTABLE_QVEL = 100.0
 _COS10, _COS30 = float(np.cos(np.deg2rad(10.0))), float(np.cos(np.deg2rad(30.0)))
 _WARN_IDS = (int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
              int(mujoco.mjtWarning.mjWARN_BADQVEL))
 
-PANDA_RANGES = np.array([[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973], [-3.0718, -0.0698],
-                         [-2.8973, 2.8973], [-0.0175, 3.7525], [-2.8973, 2.8973]])
+PANDA_RANGES = np.array([[-2.8973, 2.8973], [-1.7628, 1.7628], [-2.8973, 2.8973],
+                         [-3.0718, -0.0698], [-2.8973, 2.8973], [-0.0175, 3.7525],
+                         [-2.8973, 2.8973]])
 PANDA_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 HOME_PINCH = {"left": (0.40, 0.22, 0.25), "right": (0.40, -0.22, 0.25)}
 DISTURBANCES = ("regrasp", "reopen", "reinsert", "adapt_grasp")
-DISTURBANCE_LABELS = {"regrasp": "Re-grasp (object replaced in tray)",            # Table q2_disturbance's rows
+DISTURBANCE_LABELS = {"regrasp": "Re-grasp (object replaced in tray)",  # Table q2_disturbance rows
                       "reopen": "Re-open/close (case state inverted)",
                       "reinsert": "Re-insert (pod dislodged)",
                       "adapt_grasp": "Adapt grasp (tray reshuffled mid-execution)"}
@@ -129,21 +138,22 @@ STAGE_NAMES = ("grasp_case", "open_case", "grasp_R_pod", "insert_R_pod",
                "grasp_L_pod", "insert_L_pod", "close_case", "place_case")
 
 OBS_LAYOUT = {
-    "left_pinch_pos": (0, 3), "left_yaw_sincos": (3, 5), "left_gripper": (5, 6), "left_qpos": (6, 13),
-    "right_pinch_pos": (13, 16), "right_yaw_sincos": (16, 18), "right_gripper": (18, 19), "right_qpos": (19, 26),
+    "left_pinch_pos": (0, 3), "left_yaw_sincos": (3, 5), "left_gripper": (5, 6),
+    "left_qpos": (6, 13), "right_pinch_pos": (13, 16), "right_yaw_sincos": (16, 18),
+    "right_gripper": (18, 19), "right_qpos": (19, 26),
     "case_pos": (26, 29), "case_quat": (29, 33), "lid_angle": (33, 34),
     "pod_R_pos": (34, 37), "pod_R_quat": (37, 41), "pod_L_pos": (41, 44), "pod_L_quat": (44, 48),
 }
 OBS_DIM = 48
 PROPRIO_DIM = 26
 OBS_MODES = ("state", "relative", "pixels")
-REL_DIM = 49            # relative_features(obs).shape[-1]; obs_mode "relative" observes OBS_DIM + REL_DIM
-ENV_IDS = {"flowdpg/AirPods-v0": "standard", "flowdpg/AirPodsEasy-v0": "easy"}  # Gymnasium id -> task
+REL_DIM = 49  # relative_features(obs).shape[-1]; obs_mode "relative" observes OBS_DIM + REL_DIM
+ENV_IDS = {"flowdpg/AirPods-v0": "standard", "flowdpg/AirPodsEasy-v0": "easy"}  # Gymnasium id: task
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Small helpers
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 def wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
@@ -167,7 +177,8 @@ def mat_yaw(R: np.ndarray) -> float:
 
 
 def nearest_mod_pi(target: float, ref: float) -> float:
-    """The angle congruent to `target` modulo pi that is closest to `ref` (grippers/pods are pi-symmetric)."""
+    """The angle congruent to `target` modulo pi that is closest to `ref` (grippers/pods are
+    pi-symmetric)."""
     return ref + float(wrap(2 * (target - ref)) / 2)
 
 
@@ -176,27 +187,31 @@ def quat_mat(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
                      2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*w.shape, 3, 3)
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+                    -1).reshape(*w.shape, 3, 3)
 
 
 def relative_features(obs: np.ndarray) -> np.ndarray:
-    """Object-relative features (..., REL_DIM) of state observations (..., OBS_DIM), computed from the
-    observation alone with the scene's fixed geometry (the sites of build_mjcf), as robosuite's object
-    observations are.  The observation mode "relative" appends them (what they do for a policy:
-    docs/experiments.md).  Per arm (left, right): the pinch point minus the case grasp site, the lid tab and
-    each pod's grasp site (4 x 3); per pod (R, L): its offset from its seat in the case frame (3) and its yaw
-    relative to the case as sin/cos of twice the angle (2: the pods and pockets are pi-symmetric); the case's
-    position relative to the place pad (3); per arm, the hand's yaw relative to the case and to each pod,
-    sin/cos of twice the angle (3 x 2: the gripper is pi-symmetric).  24 + 10 + 3 + 12 = 49 numbers."""
+    """Object-relative features (..., REL_DIM) of state observations (..., OBS_DIM), computed from
+    the observation alone with the scene's fixed geometry (the sites of build_mjcf), as robosuite's
+    object observations are.  The observation mode "relative" appends them (what they do for a
+    policy: docs/experiments.md).  Per arm (left, right): the pinch point minus the case grasp site,
+    the lid tab and each pod's grasp site (4 x 3); per pod (R, L): its offset from its seat in the
+    case frame (3) and its yaw relative to the case as sin/cos of twice the angle (2: the pods and
+    pockets are pi-symmetric); the case's position relative to the place pad (3); per arm, the
+    hand's yaw relative to the case and to each pod, sin/cos of twice the angle (3 x 2: the gripper
+    is pi-symmetric).  24 + 10 + 3 + 12 = 49 numbers."""
     o = np.asarray(obs, np.float64)
     if o.shape[-1] != OBS_DIM:
-        raise ValueError(f"relative_features expects state observations (..., {OBS_DIM}), got {o.shape}")
+        raise ValueError(f"relative_features expects state observations (..., {OBS_DIM}), got "
+                         f"{o.shape}")
     L = OBS_LAYOUT
     col = lambda k: o[..., L[k][0]:L[k][1]]
     cp, Rc = col("case_pos"), quat_mat(col("case_quat"))
-    world = lambda R, p, local: p + np.einsum("...ij,...j->...i", R, np.broadcast_to(local, p.shape))
+    world = lambda R, p, local: p + np.einsum("...ij,...j->...i", R,
+                                              np.broadcast_to(local, p.shape))
     th = col("lid_angle")[..., 0]
-    c, s = np.cos(th), np.sin(th)                                        # lid frame: rotx(-theta) about HINGE
+    c, s = np.cos(th), np.sin(th)  # lid frame: rotx(-theta) about HINGE
     tab_local = np.stack([np.full_like(th, TAB[0]), HINGE[1] + c * TAB[1] + s * TAB[2],
                           HINGE[2] - s * TAB[1] + c * TAB[2]], -1)
     sites = [world(Rc, cp, np.array([CASE_GRASP_X, 0.0, CASE_H / 2])), world(Rc, cp, tab_local)]
@@ -207,7 +222,8 @@ def relative_features(obs: np.ndarray) -> np.ndarray:
     for arm in ARMS:
         out += [col(f"{arm}_pinch_pos") - p for p in sites]
     for k in ("R", "L"):
-        rel = np.einsum("...ji,...j->...i", Rc, col(f"pod_{k}_pos") - cp)      # Rc^T (p - c): the case frame
+        # Rc^T (p - c): the case frame
+        rel = np.einsum("...ji,...j->...i", Rc, col(f"pod_{k}_pos") - cp)
         out += [rel - np.array([SLOT_X[k], 0.0, CASE_FLOOR + POD_HALF[2]])]
         d = 2 * (yaw(Rp[k]) - yaw(Rc))
         out += [np.stack([np.sin(d), np.cos(d)], -1)]
@@ -225,16 +241,17 @@ def _f(*v) -> str:
     return " ".join(f"{x:.6g}" for x in v)
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Scene
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 def _arm_xml(p: str, base, rgba: str) -> str:
-    """Franka Panda kinematic chain (public joint layout of the Panda; link offsets 0.333/0.316/0.0825/0.384/
+    """Franka Panda kinematic chain (public joint layout of the Panda; link offsets
+    0.333/0.316/0.0825/0.384/
     0.088/0.107 m), primitive geoms, gravity compensated, non-colliding."""
     bx, by = base
     seg = lambda a, b, r=0.045: f'<geom type="capsule" fromto="{_f(*a, *b)}" size="{r}"/>'
     j = lambda i: f'<joint name="{p}j{i}" range="{_f(*PANDA_RANGES[i - 1])}"/>'
-    return f"""
+    return (f"""
   <body name="{p}link0" pos="{_f(bx, by, 0)}" childclass="arm">
     <geom type="cylinder" size="0.07 0.06" pos="0 0 0.06" rgba="{rgba}"/>
     <body name="{p}link1" pos="0 0 0.333" gravcomp="1">
@@ -262,14 +279,19 @@ def _arm_xml(p: str, base, rgba: str) -> str:
                     <inertial pos="0 0 0.03" mass="0.73" diaginertia="0.001 0.0025 0.0017"/>
                     <geom type="box" size="0.02 0.09 0.025" pos="0 0 0.03"/>
                     <site name="{p}pinch" pos="0 0 0.1034" size="0.004" rgba="1 0 0 1" group="4"/>
-                    <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24" fovy="75"/>
+                    <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24" """
+                        f"""fovy="75"/>
                     <body name="{p}finger_a" pos="0 0 0.0584" gravcomp="1">
-                      <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2" armature="0.01"/>
-                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" mass="0.02" rgba="0.2 0.2 0.2 1"/>
+                      <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2" """
+                         f"""armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" mass="0.02" """
+                        f"""rgba="0.2 0.2 0.2 1"/>
                     </body>
                     <body name="{p}finger_b" pos="0 0 0.0584" gravcomp="1">
-                      <joint name="{p}fb" type="slide" axis="0 -1 0" range="0 0.04" damping="2" armature="0.01"/>
-                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" quat="0 0 0 1" mass="0.02"
+                      <joint name="{p}fb" type="slide" axis="0 -1 0" range="0 0.04" damping="2" """
+                         f"""armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" """
+                        f"""quat="0 0 0 1" mass="0.02"
                             rgba="0.2 0.2 0.2 1"/>
                     </body>
                   </body>
@@ -280,7 +302,7 @@ def _arm_xml(p: str, base, rgba: str) -> str:
         </body>
       </body>
     </body>
-  </body>"""
+  </body>""")
 
 
 def _case_xml(clearance: float = CLEARANCE) -> str:
@@ -289,14 +311,17 @@ def _case_xml(clearance: float = CLEARANCE) -> str:
     wz, wh = (H + F) / 2, (H - F) / 2
     g = 'rgba="0.93 0.93 0.95 1" mass="0.008" class="obj"'
     walls = [f'<geom type="box" size="{_f(X, Y, F / 2)}" pos="{_f(0, 0, F / 2)}" {g}/>',
-             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" pos="{_f(0, (Y + py) / 2, wz)}" {g}/>',
-             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" pos="{_f(0, -(Y + py) / 2, wz)}" {g}/>']
+             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" '
+             f'pos="{_f(0, (Y + py) / 2, wz)}" {g}/>',
+             f'<geom type="box" size="{_f(X, (Y - py) / 2, wh)}" '
+             f'pos="{_f(0, -(Y + py) / 2, wz)}" {g}/>']
     xs = sorted(SLOT_X.values())
     edges = [-X] + [e for s in xs for e in (s - px, s + px)] + [X]
     for x0, x1 in zip(edges[0::2], edges[1::2]):
-        walls.append(f'<geom type="box" size="{_f((x1 - x0) / 2, py, wh)}" pos="{_f((x0 + x1) / 2, 0, wz)}" {g}/>')
+        walls.append(f'<geom type="box" size="{_f((x1 - x0) / 2, py, wh)}" '
+                     f'pos="{_f((x0 + x1) / 2, 0, wz)}" {g}/>')
     sx, sy = CASE_INIT
-    return f"""
+    return (f"""
   <body name="case" pos="{_f(sx, sy, 0)}">
     <freejoint name="case_free"/>
     {''.join(walls)}
@@ -306,24 +331,27 @@ def _case_xml(clearance: float = CLEARANCE) -> str:
     <body name="lid" pos="{_f(*HINGE)}">
       <joint name="lid_hinge" type="hinge" axis="-1 0 0" range="{_f(*LID_RANGE)}" limited="true"
              frictionloss="0.02" damping="0.002" armature="0.0002"/>
-      <geom type="box" size="{_f(X, Y, LID_T)}" pos="{_f(0, -Y, LID_T)}" mass="0.012" rgba="0.85 0.85 0.9 1"
+      <geom type="box" size="{_f(X, Y, LID_T)}" pos="{_f(0, -Y, LID_T)}" mass="0.012" """
+        f"""rgba="0.85 0.85 0.9 1"
             class="obj"/>
-      <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001" rgba="0.3 0.5 0.9 1"
+      <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001" """
+        f"""rgba="0.3 0.5 0.9 1"
             class="obj"/>
       <site name="lid_tab" pos="{_f(*TAB)}" size="0.003" group="4"/>
     </body>
-  </body>"""
+  </body>""")
 
 
 def _pod_xml(side: str) -> str:
     x, y = TRAY_POS[0], TRAY_POS[1] + POD_TRAY_DY[side]
     rgba = "0.98 0.98 0.98 1" if side == "R" else "0.98 0.92 0.80 1"
-    return f"""
+    return (f"""
   <body name="pod_{side}" pos="{_f(x, y, TRAY_TOP + POD_HALF[2])}">
     <freejoint name="pod_{side}_free"/>
-    <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}" class="obj"/>
+    <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}" """
+      f"""class="obj"/>
     <site name="pod_{side}_grasp" pos="0 0 0.01" size="0.003" group="4"/>
-  </body>"""
+  </body>""")
 
 
 def _look_at(pos, target):
@@ -336,15 +364,15 @@ def _look_at(pos, target):
 
 
 def build_mjcf(clearance: float = CLEARANCE) -> str:
-    """The whole scene as an MJCF string (table, tray, target pad, case with pockets and lid, pods, two arms,
-    grasp equalities, cameras)."""
+    """The whole scene as an MJCF string (table, tray, target pad, case with pockets and lid, pods,
+    two arms, grasp equalities, cameras)."""
     eqs = []
     for arm in ARMS:
         for obj in ("case", "pod_R", "pod_L"):
             eqs.append(f'<weld name="{arm}_{obj}" body1="{arm}_hand" body2="{obj}" active="false" '
                        f'relpose="0 0 0 1 0 0 0" solref="0.004 1" solimp="0.99 0.995 0.001"/>')
-        eqs.append(f'<connect name="{arm}_lid" body1="{arm}_hand" body2="lid" anchor="0 0 0" active="false" '
-                   f'solref="0.02 1"/>')
+        eqs.append(f'<connect name="{arm}_lid" body1="{arm}_hand" body2="lid" anchor="0 0 0" '
+                   f'active="false" solref="0.02 1"/>')
     acts = []
     for arm in ARMS:
         for i in range(1, 8):
@@ -352,30 +380,35 @@ def build_mjcf(clearance: float = CLEARANCE) -> str:
             acts.append(f'<position name="{arm}_a{i}" joint="{arm}_j{i}" kp="{kp}" dampratio="1" '
                         f'ctrlrange="{_f(*PANDA_RANGES[i - 1])}"/>')
         for fj in ("fa", "fb"):
-            acts.append(f'<position name="{arm}_{fj}" joint="{arm}_{fj}" kp="300" dampratio="1" ctrlrange="0 0.04"/>')
+            acts.append(f'<position name="{arm}_{fj}" joint="{arm}_{fj}" kp="300" dampratio="1" '
+                        f'ctrlrange="0 0.04"/>')
     tx, ty = TRAY_POS
-    return f"""<mujoco model="airpods_dual_arm">
+    return (f"""<mujoco model="airpods_dual_arm">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="pyramidal"/>
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
   <default>
-    <default class="arm"><geom contype="0" conaffinity="0" group="1" rgba="0.92 0.92 0.94 1" density="0"/>
+    <default class="arm"><geom contype="0" conaffinity="0" group="1" """
+                           f"""rgba="0.92 0.92 0.94 1" density="0"/>
       <joint damping="5" armature="0.1"/></default>
     <default class="obj"><geom friction="0.4 0.005 0.0001" solref="0.004 1" condim="3"/></default>
   </default>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" width="256" height="256"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" """
+         f"""width="256" height="256"/>
     <material name="wood" texture="grid" texrepeat="6 6"/>
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
-    <camera name="front" pos="0.95 0 0.85" xyaxes="{_look_at((0.95, 0, 0.85), (0.5, 0, 0.0))}" fovy="45"/>
+    <camera name="front" pos="0.95 0 0.85" xyaxes="{_look_at((0.95, 0, 0.85), (0.5, 0, 0.0))}" """
+        f"""fovy="45"/>
     <camera name="top" pos="0.5 0 1.1" xyaxes="0 1 0 -1 0 0" fovy="45"/>
     <geom name="table" type="box" size="0.6 0.7 0.02" pos="0.45 0 -0.02" material="wood"/>
     <geom name="tray" type="box" size="0.045 0.065 {TRAY_TOP / 2}" pos="{_f(tx, ty, TRAY_TOP / 2)}"
           rgba="0.2 0.3 0.35 1" class="obj"/>
-    <geom name="place_pad" type="box" size="0.06 0.035 0.0005" pos="{_f(*PLACE_POS, 0.0005)}" rgba="0.2 0.8 0.3 0.6"
+    <geom name="place_pad" type="box" size="0.06 0.035 0.0005" pos="{_f(*PLACE_POS, 0.0005)}" """
+      f"""rgba="0.2 0.8 0.3 0.6"
           contype="0" conaffinity="0"/>
     {_arm_xml('left_', ARM_BASE['left'], '0.35 0.35 0.4 1')}
     {_arm_xml('right_', ARM_BASE['right'], '0.35 0.35 0.4 1')}
@@ -385,12 +418,12 @@ def build_mjcf(clearance: float = CLEARANCE) -> str:
   </worldbody>
   <equality>{''.join(eqs)}</equality>
   <actuator>{''.join(acts)}</actuator>
-</mujoco>"""
+</mujoco>""")
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Privileged stage detector
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 @dataclass
 class StageInfo:
     stage: int  # number of completed stages, 0..8
@@ -403,22 +436,26 @@ class _Ids:
 
     def __init__(self, m: mujoco.MjModel):
         n = lambda t, s: mujoco.mj_name2id(m, t, s)
-        B, J, S, E, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE,
-                         mujoco.mjtObj.mjOBJ_EQUALITY, mujoco.mjtObj.mjOBJ_ACTUATOR)
-        self.body = {k: n(B, k) for k in ("case", "pod_R", "pod_L", "lid", "left_hand", "right_hand")}
-        self.site = {k: n(S, k) for k in ("case_grasp", "pod_R_grasp", "pod_L_grasp", "lid_tab", "left_pinch",
-                                          "right_pinch", "slot_R", "slot_L")}
+        B, J, S, E, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT,
+                         mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_EQUALITY,
+                         mujoco.mjtObj.mjOBJ_ACTUATOR)
+        self.body = {k: n(B, k) for k in ("case", "pod_R", "pod_L", "lid", "left_hand",
+                                          "right_hand")}
+        self.site = {k: n(S, k) for k in ("case_grasp", "pod_R_grasp", "pod_L_grasp", "lid_tab",
+                                          "left_pinch", "right_pinch", "slot_R", "slot_L")}
         self.eq = {(a, o): n(E, f"{a}_{o}") for a in ARMS for o in OBJECTS}
         self.arm_jnt = np.array([[n(J, f"{a}_j{i}") for i in range(1, 8)] for a in ARMS])
         self.arm_qadr = m.jnt_qposadr[self.arm_jnt]
         self.arm_dadr = m.jnt_dofadr[self.arm_jnt]
-        self.finger_qadr = np.array([[m.jnt_qposadr[n(J, f"{a}_{f}")] for f in ("fa", "fb")] for a in ARMS])
+        self.finger_qadr = np.array([[m.jnt_qposadr[n(J, f"{a}_{f}")] for f in ("fa", "fb")]
+                                     for a in ARMS])
         self.arm_act = np.array([[n(A, f"{a}_a{i}") for i in range(1, 8)] for a in ARMS])
         self.finger_act = np.array([[n(A, f"{a}_{f}") for f in ("fa", "fb")] for a in ARMS])
         self.lid_qadr = m.jnt_qposadr[n(J, "lid_hinge")]
         self.free_qadr = {k: m.jnt_qposadr[n(J, f"{k}_free")] for k in ("case", "pod_R", "pod_L")}
         self.free_dadr = {k: m.jnt_dofadr[n(J, f"{k}_free")] for k in ("case", "pod_R", "pod_L")}
-        self.cams = {k: n(mujoco.mjtObj.mjOBJ_CAMERA, k) for k in ("front", "left_wrist", "right_wrist", "top")}
+        self.cams = {k: n(mujoco.mjtObj.mjOBJ_CAMERA, k)
+                     for k in ("front", "left_wrist", "right_wrist", "top")}
 
 
 def held_by(d: mujoco.MjData, ids: _Ids, obj: str) -> str | None:
@@ -429,23 +466,25 @@ def held_by(d: mujoco.MjData, ids: _Ids, obj: str) -> str | None:
 
 
 def pod_in_case(d: mujoco.MjData, ids: _Ids, side: str) -> np.ndarray:
-    """R pod / L pod centre in the case frame minus its seated position (pocket centre, pod on the floor)."""
+    """R pod / L pod centre in the case frame minus its seated position (pocket centre, pod on the
+    floor)."""
     Rc = d.xmat[ids.body["case"]].reshape(3, 3)
     rel = Rc.T @ (d.xpos[ids.body[f"pod_{side}"]] - d.xpos[ids.body["case"]])
     return rel - np.array([SLOT_X[side], 0.0, CASE_FLOOR + POD_HALF[2]])
 
 
 def pod_seated(d: mujoco.MjData, ids: _Ids, side: str, clearance: float = CLEARANCE) -> bool:
-    """Pod inside its pocket: laterally within the clearance (+1 mm), bottom within 6 mm of the pocket floor,
-    and parallel to the case (< 10 deg)."""
+    """Pod inside its pocket: laterally within the clearance (+1 mm), bottom within 6 mm of the
+    pocket floor, and parallel to the case (< 10 deg)."""
     e = pod_in_case(d, ids, side)
     zc = d.xmat[ids.body["case"]].reshape(3, 3)[:, 2]
     zp = d.xmat[ids.body[f"pod_{side}"]].reshape(3, 3)[:, 2]
-    return bool(abs(e[0]) < clearance + 0.001 and abs(e[1]) < clearance + 0.001 and -0.002 < e[2] < 0.006
-                and float(zc @ zp) > _COS10)
+    return bool(abs(e[0]) < clearance + 0.001 and abs(e[1]) < clearance + 0.001
+                and -0.002 < e[2] < 0.006 and float(zc @ zp) > _COS10)
 
 
-def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids, clearance: float = CLEARANCE) -> StageInfo:
+def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids,
+                 clearance: float = CLEARANCE) -> StageInfo:
     """Privileged stage detector: reads only sim state (poses, lid angle, active grasp equalities).
     Call after mj_forward / mj_step (uses d.xpos, d.xmat)."""
     lid = float(d.qpos[ids.lid_qadr])
@@ -468,33 +507,37 @@ def detect_stage(m: mujoco.MjModel, d: mujoco.MjData, ids: _Ids, clearance: floa
          lid_closed and r_in and l_in and placed]
     stage = max(k for k, c in enumerate(C) if c)
     flags = np.arange(8) < stage
-    pred = dict(case_held=case_held, lid_angle=lid, lid_open=lid_open, lid_closed=lid_closed, r_held=r_held,
-                l_held=l_held, r_seated=r_in, l_seated=l_in, case_placed=placed)
+    pred = dict(case_held=case_held, lid_angle=lid, lid_open=lid_open, lid_closed=lid_closed,
+                r_held=r_held, l_held=l_held, r_seated=r_in, l_seated=l_in, case_placed=placed)
     return StageInfo(stage, flags, pred)
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Environment
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 class AirPodsEnv(gymnasium.Env):
-    """Gymnasium env: reset(seed=, options=) -> (obs, info); step(a) -> (obs, reward, terminated, truncated, info).
-    render() -> the front camera frame, for render_mode "rgb_array" and None alike (module docstring)."""
+    """Gymnasium env: reset(seed=, options=) -> (obs, info); step(a) -> (obs, reward, terminated,
+    truncated, info). render() -> the front camera frame, for render_mode "rgb_array" and None alike
+    (module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, obs_mode: str = "state", image_size: int = 96, max_steps: int = MAX_STEPS,
-                 disturbance: str | None = None, render_size: tuple[int, int] = (480, 640), task="standard",
-                 render_mode: str | None = None):
+                 disturbance: str | None = None, render_size: tuple[int, int] = (480, 640),
+                 task="standard", render_mode: str | None = None):
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if disturbance is not None and disturbance not in DISTURBANCES:
-            raise ValueError(f"disturbance must be one of {DISTURBANCES} or None, got {disturbance!r}")
+            raise ValueError(f"disturbance must be one of {DISTURBANCES} or None, got "
+                             f"{disturbance!r}")
         if int(max_steps) <= 0:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
         self.obs_mode, self.image_size, self.max_steps = obs_mode, int(image_size), int(max_steps)
-        self.disturbance, self.render_size, self.task = disturbance, tuple(render_size), get_task(task)
+        self.disturbance, self.render_size, self.task = (disturbance, tuple(render_size),
+                                                         get_task(task))
         self.render_mode = render_mode
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.task.clearance))
         self.data = mujoco.MjData(self.model)
@@ -510,25 +553,30 @@ class AirPodsEnv(gymnasium.Env):
         self.action_space = Box(-np.ones(ACTION_DIM, np.float32), np.ones(ACTION_DIM, np.float32))
         if obs_mode != "pixels":
             n = OBS_DIM + (REL_DIM if obs_mode == "relative" else 0)
-            self.observation_space = Box(np.full(n, -np.inf, np.float32), np.full(n, np.inf, np.float32))
+            self.observation_space = Box(np.full(n, -np.inf, np.float32),
+                                         np.full(n, np.inf, np.float32))
         else:
             S = self.image_size
-            cams = {k: Box(0, 255, (S, S, 3), np.uint8) for k in ("front", "wrist_left", "wrist_right")}
+            cams = {k: Box(0, 255, (S, S, 3), np.uint8)
+                    for k in ("front", "wrist_left", "wrist_right")}
             self.observation_space = Dict({"state": Box(np.full(PROPRIO_DIM, -np.inf, np.float32),
-                                                        np.full(PROPRIO_DIM, np.inf, np.float32)), **cams})
+                                                        np.full(PROPRIO_DIM, np.inf, np.float32)),
+                                           **cams})
         self._home = self._solve_home()
         self._needs_reset = True
         self.physics_time = 0.0  # seconds spent inside mj_step (for bench_airpods_env.py)
 
     # ---------------- kinematics / IK ----------------
     def _target_rot(self, yaw: float) -> np.ndarray:
-        c, s = np.cos(yaw), np.sin(yaw)  # = rotz(yaw) @ diag(1, -1, -1): gripper z down, yaw about world z
+        # rotz(yaw) @ diag(1, -1, -1): gripper z down, yaw about world z
+        c, s = np.cos(yaw), np.sin(yaw)
         return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
     def _ik_iterate(self, q: np.ndarray, p_t: np.ndarray, yaw_t: np.ndarray, iters: int,
                     null_gain: float = 0.05) -> np.ndarray:
-        """DLS IK on the scratch MjData for both arms at once. q (2,7) warm start -> (2,7) joint targets.
-        dq = J^T (J J^T + lam^2 I)^-1 e  +  (I - J^+ J) k (q_home - q), e = [position error, rotation error]."""
+        """DLS IK on the scratch MjData for both arms at once. q (2,7) warm start -> (2,7) joint
+        targets. dq = J^T (J J^T + lam^2 I)^-1 e  +  (I - J^+ J) k (q_home - q), e = [position
+        error, rotation error]."""
         m, sd, ids = self.model, self._scratch, self.ids
         q = q.copy()
         lam2I = 0.03 ** 2 * np.eye(6)
@@ -542,7 +590,8 @@ class AirPodsEnv(gymnasium.Env):
             mujoco.mj_comPos(m, sd)
             for i in range(2):
                 sid = self._pinch_sid[i]
-                M = Rts[i] @ sd.site_xmat[sid].reshape(3, 3).T  # rotation error, small-angle axis * sin(angle)
+                # rotation error, small-angle axis * sin(angle)
+                M = Rts[i] @ sd.site_xmat[sid].reshape(3, 3).T
                 e[:3] = p_t[i] - sd.site_xpos[sid]
                 e[3] = 0.5 * (M[2, 1] - M[1, 2])
                 e[4] = 0.5 * (M[0, 2] - M[2, 0])
@@ -574,7 +623,7 @@ class AirPodsEnv(gymnasium.Env):
                 raise RuntimeError(f"home IK failed for {a} arm (error {err:.4f} m)")
         return q
 
-    # ---------------- state access (privileged; used by detector, demonstrator, tests) ----------------
+    # -------------- state access (privileged; used by detector, demonstrator, tests) --------------
     def pinch_pose(self, i: int) -> tuple[np.ndarray, float]:
         sid = self.ids.site[f"{ARMS[i]}_pinch"]
         return self.data.site_xpos[sid].copy(), mat_yaw(self.data.site_xmat[sid].reshape(3, 3))
@@ -609,7 +658,8 @@ class AirPodsEnv(gymnasium.Env):
 
     # ---------------- scene editing (reset, disturbances, tests) ----------------
     def set_object_pose(self, name: str, pos, quat=None, yaw: float | None = None):
-        """Teleport a free object (case, pod_R, pod_L); zero its velocity. Call forward() afterwards."""
+        """Teleport a free object (case, pod_R, pod_L); zero its velocity. Call forward()
+        afterwards."""
         qa, da = self.ids.free_qadr[name], self.ids.free_dadr[name]
         if quat is None:
             quat = yaw_quat(0.0 if yaw is None else yaw)
@@ -656,11 +706,12 @@ class AirPodsEnv(gymnasium.Env):
         d, ids = self.data, self.ids
         pinch = d.site_xpos[ids.site[f"{ARMS[i]}_pinch"]]
         Rh = d.site_xmat[ids.site[f"{ARMS[i]}_pinch"]].reshape(3, 3)
-        for obj, site in (("pod_R", "pod_R_grasp"), ("pod_L", "pod_L_grasp"), ("case", "case_grasp"),
-                          ("lid", "lid_tab")):
+        for obj, site in (("pod_R", "pod_R_grasp"), ("pod_L", "pod_L_grasp"),
+                          ("case", "case_grasp"), ("lid", "lid_tab")):
             if held_by(d, ids, obj) is not None:
                 continue
-            if np.linalg.norm(d.site_xpos[ids.site[site]] - pinch) > GRASP_RADIUS[obj] * self.task.grasp_radius_scale:
+            if (np.linalg.norm(d.site_xpos[ids.site[site]] - pinch)
+                    > GRASP_RADIUS[obj] * self.task.grasp_radius_scale):
                 continue
             if obj != "lid":
                 Ro = d.xmat[ids.body[obj]].reshape(3, 3)
@@ -673,7 +724,8 @@ class AirPodsEnv(gymnasium.Env):
 
     # ---------------- gym API ----------------
     def reset(self, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)  # Gymnasium seeding; np_random(seed) is the stream of np.random.default_rng(seed)
+        # Gymnasium seeding; np_random(seed) is the stream of np.random.default_rng(seed)
+        super().reset(seed=seed)
         rng = self.np_random
         m, d, ids = self.model, self.data, self.ids
         mujoco.mj_resetData(m, d)
@@ -685,7 +737,8 @@ class AirPodsEnv(gymnasium.Env):
         d.eq_active[:] = 0
         tk = self.task
         cx, cy = np.array(CASE_INIT) + rng.uniform(-tk.case_rand_xy, tk.case_rand_xy, 2)
-        self.set_object_pose("case", (cx, cy, 0.0), yaw=rng.uniform(-tk.case_rand_yaw, tk.case_rand_yaw))
+        self.set_object_pose("case", (cx, cy, 0.0),
+                             yaw=rng.uniform(-tk.case_rand_yaw, tk.case_rand_yaw))
         self.set_lid(0.0)
         for side in ("R", "L"):
             self._place_pod_in_tray(side, side, rng)
@@ -715,15 +768,18 @@ class AirPodsEnv(gymnasium.Env):
                              yaw=rng.uniform(-tk.pod_rand_yaw, tk.pod_rand_yaw))
 
     def check_action(self, action) -> tuple[np.ndarray, bool]:
-        """Validate an action: ValueError on wrong shape / non-finite; clip to [-1, 1] (returns clipped flag)."""
+        """Validate an action: ValueError on wrong shape / non-finite; clip to [-1, 1] (returns
+        clipped flag)."""
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): {e}") from None
+            raise ValueError(f"action must be a numeric array of shape ({ACTION_DIM},): "
+                             f"{e}") from None
         if a.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
         if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN or inf at indices {np.flatnonzero(~np.isfinite(a)).tolist()}")
+            raise ValueError(f"action contains NaN or inf at indices "
+                             f"{np.flatnonzero(~np.isfinite(a)).tolist()}")
         c = np.clip(a, -1.0, 1.0)
         return c, bool(np.any(c != a))
 
@@ -733,7 +789,8 @@ class AirPodsEnv(gymnasium.Env):
                                "simulation went unstable; call reset() before step()")
         a, clipped = self.check_action(action)
         m, d, ids = self.model, self.data, self.ids
-        # 1) integrate Cartesian targets (both arms), clamp to workspace, leash to the measured pinch point
+        # 1) integrate Cartesian targets (both arms), clamp to workspace, leash to the measured
+        # pinch point
         U = a.reshape(2, 5)
         p_meas = d.site_xpos[self._pinch_sid]
         p = np.clip(self._p_cmd + U[:, :3] * DPOS_SCALE, WORKSPACE_LO, WORKSPACE_HI)
@@ -781,7 +838,8 @@ class AirPodsEnv(gymnasium.Env):
 
     def _warn_count(self) -> int:
         w = self.data.warning
-        return int(w[_WARN_IDS[0]].number) + int(w[_WARN_IDS[1]].number) + int(w[_WARN_IDS[2]].number)
+        return (int(w[_WARN_IDS[0]].number) + int(w[_WARN_IDS[1]].number)
+                + int(w[_WARN_IDS[2]].number))
 
     def _check_unstable(self) -> bool:
         d = self.data
@@ -790,23 +848,26 @@ class AirPodsEnv(gymnasium.Env):
         return bool(not ok or self._warn_count() > self._warn0)
 
     def _info(self, si: StageInfo, clipped: bool) -> dict:
-        return {"stage": si.stage, "stage_flags": si.flags.copy(), "stage_reached": self._reached.copy(),
-                "max_stage": self._max_stage,
-                "success": bool(si.stage == 8 and not self._unstable), "unstable": bool(self._unstable),
-                "action_clipped": clipped, "held": (self.held(0), self.held(1)),
-                "lid_angle": si.predicates["lid_angle"], "disturbance": self.disturbance,
-                "disturbance_fired": self._disturbed, "disturbance_step": self._disturb_step, "t": self._t}
+        return {"stage": si.stage, "stage_flags": si.flags.copy(),
+                "stage_reached": self._reached.copy(), "max_stage": self._max_stage,
+                "success": bool(si.stage == 8 and not self._unstable),
+                "unstable": bool(self._unstable), "action_clipped": clipped,
+                "held": (self.held(0), self.held(1)), "lid_angle": si.predicates["lid_angle"],
+                "disturbance": self.disturbance, "disturbance_fired": self._disturbed,
+                "disturbance_step": self._disturb_step, "t": self._t}
 
     # ---------------- disturbances ----------------
     def _maybe_disturb(self, st: StageInfo) -> bool:
-        """Fire the configured disturbance once, when its trigger condition holds. Returns True if it fired."""
+        """Fire the configured disturbance once, when its trigger condition holds. Returns True if
+        it fired."""
         if self.disturbance is None or self._disturbed:
             return False
         d, ids, rng = self.data, self.ids, self.np_random
         fire = False
         if self.disturbance == "regrasp":
             arm = held_by(d, ids, "pod_R")
-            if st.stage >= 3 and arm is not None and self.body_pose("pod_R")[0][2] > TRAY_TOP + POD_HALF[2] + 0.03:
+            if (st.stage >= 3 and arm is not None
+                    and self.body_pose("pod_R")[0][2] > TRAY_TOP + POD_HALF[2] + 0.03):
                 self.detach(ARMS.index(arm))
                 self._place_pod_in_tray("R", "R", rng)
                 fire = True
@@ -824,7 +885,8 @@ class AirPodsEnv(gymnasium.Env):
             if st.stage == 2:
                 pod = self.body_pose("pod_R")[0]
                 for i in range(2):
-                    if self.held(i) is None and np.linalg.norm(self.pinch_pose(i)[0][:2] - pod[:2]) < 0.10:
+                    if (self.held(i) is None
+                            and np.linalg.norm(self.pinch_pose(i)[0][:2] - pod[:2]) < 0.10):
                         self._place_pod_in_tray("R", "L", rng)
                         self._place_pod_in_tray("L", "R", rng)
                         fire = True
@@ -836,7 +898,8 @@ class AirPodsEnv(gymnasium.Env):
 
     # ---------------- observations / rendering ----------------
     def _state_vector(self) -> np.ndarray:
-        """The (48,) state observation, layout OBS_LAYOUT (gathered with precomputed index arrays)."""
+        """The (48,) state observation, layout OBS_LAYOUT (gathered with precomputed index
+        arrays)."""
         d, ids = self.data, self.ids
         out = np.empty(OBS_DIM, np.float64)
         sx = d.site_xmat[self._pinch_sid]  # (2, 9): yaw of the hand x axis = atan2(R10, R00)
@@ -865,7 +928,8 @@ class AirPodsEnv(gymnasium.Env):
                 "wrist_left": self.render_camera("left_wrist", S, S, shadows=False),
                 "wrist_right": self.render_camera("right_wrist", S, S, shadows=False)}
 
-    def render_camera(self, camera: str, height: int, width: int, shadows: bool = True) -> np.ndarray:
+    def render_camera(self, camera: str, height: int, width: int,
+                      shadows: bool = True) -> np.ndarray:
         """RGB uint8 (height, width, 3) from a named camera: front, top, left_wrist, right_wrist."""
         key = (height, width)
         if key not in self._renderers:
@@ -877,8 +941,8 @@ class AirPodsEnv(gymnasium.Env):
         return r.render().copy()
 
     def render(self, camera: str = "front") -> np.ndarray:
-        """RGB uint8 (H, W, 3) frame of `camera` at render_size, for videos: Gymnasium's "rgb_array" frame.
-        Returned for render_mode=None too (the module docstring says why)."""
+        """RGB uint8 (H, W, 3) frame of `camera` at render_size, for videos: Gymnasium's "rgb_array"
+        frame. Returned for render_mode=None too (the module docstring says why)."""
         return self.render_camera(camera, *self.render_size)
 
     def close(self):
@@ -887,9 +951,9 @@ class AirPodsEnv(gymnasium.Env):
         self._renderers = {}
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Gymnasium registration (idempotent: a second import or importlib.reload() registers nothing new)
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 for _id, _task in ENV_IDS.items():
     if _id not in gymnasium.registry:
         gymnasium.register(_id, entry_point=f"{__name__}:AirPodsEnv", kwargs={"task": _task})
