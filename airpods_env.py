@@ -279,19 +279,19 @@ def _arm_xml(p: str, base, rgba: str) -> str:
                     <inertial pos="0 0 0.03" mass="0.73" diaginertia="0.001 0.0025 0.0017"/>
                     <geom type="box" size="0.02 0.09 0.025" pos="0 0 0.03"/>
                     <site name="{p}pinch" pos="0 0 0.1034" size="0.004" rgba="1 0 0 1" group="4"/>
-                    <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24" """
-                        f"""fovy="75"/>
+                    <camera name="{p}wrist" pos="0.07 0 0.01" xyaxes="0 -1 0 -0.97 0 0.24"
+                           fovy="75"/>
                     <body name="{p}finger_a" pos="0 0 0.0584" gravcomp="1">
-                      <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2" """
-                         f"""armature="0.01"/>
-                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" mass="0.02" """
-                        f"""rgba="0.2 0.2 0.2 1"/>
+                      <joint name="{p}fa" type="slide" axis="0 1 0" range="0 0.04" damping="2"
+                            armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" mass="0.02"
+                           rgba="0.2 0.2 0.2 1"/>
                     </body>
                     <body name="{p}finger_b" pos="0 0 0.0584" gravcomp="1">
-                      <joint name="{p}fb" type="slide" axis="0 -1 0" range="0 0.04" damping="2" """
-                         f"""armature="0.01"/>
-                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026" """
-                        f"""quat="0 0 0 1" mass="0.02"
+                      <joint name="{p}fb" type="slide" axis="0 -1 0" range="0 0.04" damping="2"
+                            armature="0.01"/>
+                      <geom type="box" size="0.009 0.004 0.026" pos="0 0.004 0.026"
+                           quat="0 0 0 1" mass="0.02"
                             rgba="0.2 0.2 0.2 1"/>
                     </body>
                   </body>
@@ -331,11 +331,11 @@ def _case_xml(clearance: float = CLEARANCE) -> str:
     <body name="lid" pos="{_f(*HINGE)}">
       <joint name="lid_hinge" type="hinge" axis="-1 0 0" range="{_f(*LID_RANGE)}" limited="true"
              frictionloss="0.02" damping="0.002" armature="0.0002"/>
-      <geom type="box" size="{_f(X, Y, LID_T)}" pos="{_f(0, -Y, LID_T)}" mass="0.012" """
-        f"""rgba="0.85 0.85 0.9 1"
+      <geom type="box" size="{_f(X, Y, LID_T)}" pos="{_f(0, -Y, LID_T)}" mass="0.012"
+           rgba="0.85 0.85 0.9 1"
             class="obj"/>
-      <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001" """
-        f"""rgba="0.3 0.5 0.9 1"
+      <geom type="box" size="{_f(0.008, 0.006, LID_T)}" pos="{_f(*TAB)}" mass="0.001"
+           rgba="0.3 0.5 0.9 1"
             class="obj"/>
       <site name="lid_tab" pos="{_f(*TAB)}" size="0.003" group="4"/>
     </body>
@@ -348,8 +348,8 @@ def _pod_xml(side: str) -> str:
     return (f"""
   <body name="pod_{side}" pos="{_f(x, y, TRAY_TOP + POD_HALF[2])}">
     <freejoint name="pod_{side}_free"/>
-    <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}" """
-      f"""class="obj"/>
+    <geom name="pod_{side}_geom" type="box" size="{_f(*POD_HALF)}" mass="0.01" rgba="{rgba}"
+         class="obj"/>
     <site name="pod_{side}_grasp" pos="0 0 0.01" size="0.003" group="4"/>
   </body>""")
 
@@ -389,26 +389,26 @@ def build_mjcf(clearance: float = CLEARANCE) -> str:
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="2048"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
   <default>
-    <default class="arm"><geom contype="0" conaffinity="0" group="1" """
-                           f"""rgba="0.92 0.92 0.94 1" density="0"/>
+    <default class="arm"><geom contype="0" conaffinity="0" group="1"
+                              rgba="0.92 0.92 0.94 1" density="0"/>
       <joint damping="5" armature="0.1"/></default>
     <default class="obj"><geom friction="0.4 0.005 0.0001" solref="0.004 1" condim="3"/></default>
   </default>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3" """
-         f"""width="256" height="256"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3"
+            width="256" height="256"/>
     <material name="wood" texture="grid" texrepeat="6 6"/>
   </asset>
   <worldbody>
     <light pos="0.5 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
-    <camera name="front" pos="0.95 0 0.85" xyaxes="{_look_at((0.95, 0, 0.85), (0.5, 0, 0.0))}" """
-        f"""fovy="45"/>
+    <camera name="front" pos="0.95 0 0.85" xyaxes="{_look_at((0.95, 0, 0.85), (0.5, 0, 0.0))}"
+           fovy="45"/>
     <camera name="top" pos="0.5 0 1.1" xyaxes="0 1 0 -1 0 0" fovy="45"/>
     <geom name="table" type="box" size="0.6 0.7 0.02" pos="0.45 0 -0.02" material="wood"/>
     <geom name="tray" type="box" size="0.045 0.065 {TRAY_TOP / 2}" pos="{_f(tx, ty, TRAY_TOP / 2)}"
           rgba="0.2 0.3 0.35 1" class="obj"/>
-    <geom name="place_pad" type="box" size="0.06 0.035 0.0005" pos="{_f(*PLACE_POS, 0.0005)}" """
-      f"""rgba="0.2 0.8 0.3 0.6"
+    <geom name="place_pad" type="box" size="0.06 0.035 0.0005" pos="{_f(*PLACE_POS, 0.0005)}"
+         rgba="0.2 0.8 0.3 0.6"
           contype="0" conaffinity="0"/>
     {_arm_xml('left_', ARM_BASE['left'], '0.35 0.35 0.4 1')}
     {_arm_xml('right_', ARM_BASE['right'], '0.35 0.35 0.4 1')}
