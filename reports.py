@@ -1,6 +1,6 @@
-"""Reports of a run: the plots (training curves, toy rollouts, stage coverage, values along a rollout), the
-tables in the paper's layouts (Table main_airpods per run and over seeds, Table q2_disturbance) as
-Markdown/CSV/JSON, and the seed summaries of `evaluate.py summarize`.
+"""Reports of a run: the plots (training curves, toy rollouts, stage coverage, values along a
+rollout), the tables in the paper's layouts (Table main_airpods per run and over seeds, Table
+q2_disturbance) as Markdown/CSV/JSON, and the seed summaries of `evaluate.py summarize`.
 """
 import csv
 import json
@@ -18,40 +18,43 @@ from data import ENVS
 
 # ============================================================================ plots
 def progress_bar(total, desc, initial=0, unit="step"):
-    """A progress bar with an ETA (tqdm) when stdout is a terminal; otherwise a disabled one, whose calls do
-    nothing, so that logs and pipes get only the plain lines their callers print."""
-    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stdout, dynamic_ncols=True,
-                disable=not sys.stdout.isatty())
+    """A progress bar with an ETA (tqdm) when stdout is a terminal; otherwise a disabled one, whose
+    calls do nothing, so that logs and pipes get only the plain lines their callers print."""
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stdout,
+                dynamic_ncols=True, disable=not sys.stdout.isatty())
 
 
 def progress_text(ph, metrics):
-    """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the cosine."""
+    """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the
+    cosine."""
     cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
     qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
-    acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") + \
-        "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
-                                                                ("proj", "actor/proj_err", 3))
-                if key in metrics)
+    acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") \
+        + "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
+                                                                  ("proj", "actor/proj_err", 3))
+                  if key in metrics)
     return acs + qs + cs + (f" D_on {ph.n_kept} episodes" if ph.online else "")
 
 
 def report_progress(ph, bar, k, metrics, t0):
-    """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain line about
-    every twentieth of the phase, with the elapsed time and the time left."""
+    """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain
+    line about every twentieth of the phase, with the elapsed time and the time left."""
     bar.update(k - bar.n)
     if not bar.disable:
         bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
         return
-    every = max(1, ph.n_steps // 20) if ph.n_steps else 500         # an episode budget: its length is not known
+    every = max(1, ph.n_steps // 20) if ph.n_steps else 500  # an episode budget: length not known
     if k // every != (k - 1) // every or k == ph.n_steps:
         done, spent = k - ph.k0, time.time() - t0
-        left = f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps else "D_on filling"
-        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: {progress_text(ph, metrics)}",
-              flush=True)
+        left = (f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps
+                else "D_on filling")
+        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: "
+              f"{progress_text(ph, metrics)}", flush=True)
 
 
 def pyplot():
-    """matplotlib.pyplot on the file-only Agg backend (imported on first use: training needs no matplotlib)."""
+    """matplotlib.pyplot on the file-only Agg backend (imported on first use: training needs no
+    matplotlib)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -61,8 +64,9 @@ def pyplot():
 def plot_curves(metrics_path, out):
     plt = pyplot()
     rows = [json.loads(l) for l in open(metrics_path) if l.strip()]
-    keys = ["actor/loss", "actor/bc", "critic/q_loss", "critic/v_loss", "actor/lambda", "actor/proj_err",
-            "actor/q_disc", "diag/cos_flowdpg_bptt", "critic/v_mean", "critic/q_min_mean"]
+    keys = ["actor/loss", "actor/bc", "critic/q_loss", "critic/v_loss", "actor/lambda",
+            "actor/proj_err", "actor/q_disc", "diag/cos_flowdpg_bptt", "critic/v_mean",
+            "critic/q_min_mean"]
     phases = [p for p in dict.fromkeys(r["phase"] for r in rows) if p != "sarm"]
     colors = {p: f"C{i}" for i, p in enumerate(phases)}
     fig, axes = plt.subplots(3, 4, figsize=(18, 9.5))
@@ -70,7 +74,8 @@ def plot_curves(metrics_path, out):
     axes.flat[-1].set_axis_off()
     for ax, key in zip(axes.flat, keys):
         if not any(key in r for r in rows):
-            ax.text(0.5, 0.5, f"{key}\nnot logged in this run", ha="center", va="center", fontsize=9)
+            ax.text(0.5, 0.5, f"{key}\nnot logged in this run", ha="center", va="center",
+                    fontsize=9)
             ax.set_axis_off()
             continue
         for phase in phases:
@@ -81,10 +86,12 @@ def plot_curves(metrics_path, out):
                 pts = [(s + offline_end, y) for s, y in pts]
             if pts:
                 ax.plot(*zip(*pts), label=phase, lw=1, color=colors[phase])
-        ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||", "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
+        ax.set_title({"actor/proj_err": "projection error ||a_hat - x1||",
+                      "actor/q_disc": "|Q(s,a_hat) - Q(s,x1)|",
                       "diag/cos_flowdpg_bptt": "cos(FlowDPG update, BPTT-DPG grad) (toy only)",
                       "actor/bc": "L_BC (flow matching)", "critic/v_mean": "V_psi(s), batch mean",
-                      "critic/q_min_mean": "min_i Q_phi_i(s, a), batch mean"}.get(key, key), fontsize=9)
+                      "critic/q_min_mean": "min_i Q_phi_i(s, a), batch mean"}.get(key, key),
+                     fontsize=9)
         ax.set_xlabel("learner step", fontsize=8)
         if key in ("actor/proj_err", "critic/q_loss", "critic/v_loss"):
             ax.set_yscale("log")
@@ -96,11 +103,13 @@ def plot_curves(metrics_path, out):
 
 
 def learning_curve(rows):
-    """{online phase: [(online episodes, success, Avg), ...]} from metrics.jsonl's rows (--eval-every)."""
+    """{online phase: [(online episodes, success, Avg), ...]} from metrics.jsonl's rows
+    (--eval-every)."""
     out = {}
     for r in rows:
         if "curve/success" in r:
-            out.setdefault(r["phase"], []).append((r["curve/episodes"], r["curve/success"], r["curve/avg"]))
+            out.setdefault(r["phase"], []).append((r["curve/episodes"], r["curve/success"],
+                                                   r["curve/avg"]))
     return out
 
 
@@ -112,14 +121,16 @@ def write_learning_curve(run):
 
 
 def plot_learning_curve(ax, curve, colors):
-    """End-to-end success of the policy against the online episodes collected, one line per online phase."""
+    """End-to-end success of the policy against the online episodes collected, one line per online
+    phase."""
     if not curve:
-        ax.text(0.5, 0.5, "learning curve\nnot measured (--eval-every 0)", ha="center", va="center", fontsize=9)
+        ax.text(0.5, 0.5, "learning curve\nnot measured (--eval-every 0)", ha="center", va="center",
+                fontsize=9)
         ax.set_axis_off()
         return
     for phase, pts in curve.items():
-        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", ms=3, lw=1, color=colors.get(phase),
-                label=phase)
+        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", ms=3, lw=1,
+                color=colors.get(phase), label=phase)
     ax.set_title("learning curve: success of the deployed policy", fontsize=9)
     ax.set_xlabel("online episodes collected", fontsize=8)
     ax.set_ylabel("Overall, %", fontsize=8)
@@ -128,18 +139,21 @@ def plot_learning_curve(ax, curve, colors):
 
 
 def plot_toy_rollouts(results, policies, head, norm, out, v_label):
-    """Top: rollout paths of each method over the learned value landscape V_psi (key held, time 0.3).
-    Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed states, as the paths
-    p + STEP * cumsum(a) they would trace in free motion."""
+    """Top: rollout paths of each method over the learned value landscape V_psi (key held,
+    time 0.3).  Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed
+    states, as the paths p + STEP * cumsum(a) they would trace in free motion."""
     plt = pyplot()
     xs = np.linspace(-0.97, 0.97, 80)
     X, Y = np.meshgrid(xs, xs)
-    obs = np.stack([X.ravel(), Y.ravel(), X.ravel(), Y.ravel(), np.full(X.size, 0.3)], -1).astype(np.float32)
+    obs = (np.stack([X.ravel(), Y.ravel(), X.ravel(), Y.ravel(), np.full(X.size, 0.3)], -1)
+           .astype(np.float32))
     with torch.no_grad():
-        V = head.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32, device=head.v[0].weight.device))
+        V = head.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32,
+                                       device=head.v[0].weight.device))
     V = V.cpu().numpy().reshape(X.shape)
-    probe = np.array([[0.0, -0.85, 0.0, -0.5, 0.0], [-0.6, -0.3, -0.6, -0.3, 0.3], [0.6, -0.3, 0.6, -0.3, 0.3],
-                      [0.0, -0.3, 0.0, -0.3, 0.3], [-0.6, 0.4, -0.6, 0.4, 0.5], [0.6, 0.4, 0.6, 0.4, 0.5]], np.float32)
+    probe = np.array([[0.0, -0.85, 0.0, -0.5, 0.0], [-0.6, -0.3, -0.6, -0.3, 0.3],
+                      [0.6, -0.3, 0.6, -0.3, 0.3], [0.0, -0.3, 0.0, -0.3, 0.3],
+                      [-0.6, 0.4, -0.6, 0.4, 0.5], [0.6, 0.4, 0.6, 0.4, 0.5]], np.float32)
     n = len(results)
     fig, axes = plt.subplots(2, n, figsize=(5 * n, 10), squeeze=False)
     bx, by = toy_env.BLOCK_HALF
@@ -154,11 +168,12 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
             ax.set_aspect("equal")
         for e in episodes[:30]:
             p = e["obs"][:, :2]
-            axes[0, col].plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red", lw=0.8, alpha=0.8)
+            axes[0, col].plot(p[:, 0], p[:, 1], color="tab:orange" if e["success"] else "tab:red",
+                              lw=0.8, alpha=0.8)
             axes[0, col].plot(*e["obs"][0, 2:4], "y*", ms=6)
-        axes[0, col].set_title(f"{name}\nrollouts, success {np.mean([e['success'] for e in episodes]):.0%}",
-                               fontsize=10)
-        chunks = policies[name](np.repeat(probe, 16, axis=0))                   # (6 * 16, H, 2) raw actions
+        axes[0, col].set_title(f"{name}\nrollouts, success "
+                               f"{np.mean([e['success'] for e in episodes]):.0%}", fontsize=10)
+        chunks = policies[name](np.repeat(probe, 16, axis=0))  # (6 * 16, H, 2) raw actions
         for k, c in enumerate(chunks):
             o = probe[k // 16]
             path = o[:2] + toy_env.STEP * np.cumsum(np.clip(c, -1, 1), axis=0)
@@ -171,7 +186,8 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
 
 
 def plot_stage_coverage(rollouts, stage_names, out):
-    """Cumulative stage coverage (as Fig. q4_stage_coverage): share of evaluation episodes reaching each stage."""
+    """Cumulative stage coverage (as Fig. q4_stage_coverage): share of evaluation episodes reaching
+    each stage."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(1.2 * len(stage_names) + 3, 3.5))
     for name, episodes in rollouts.items():
@@ -187,8 +203,9 @@ def plot_stage_coverage(rollouts, stage_names, out):
 
 
 def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
-    """Along one evaluation rollout (as App. C, fig:sarm_value): SARM's stage z(o_t) and progress phi(o_t),
-    and the learned V_psi(s_t) and min_i Q_phi_i(s_t, a_{t:t+H}) with the chunk the policy executed."""
+    """Along one evaluation rollout (as App. C, fig:sarm_value): SARM's stage z(o_t) and progress
+    phi(o_t), and the learned V_psi(s_t) and min_i Q_phi_i(s_t, a_{t:t+H}) with the chunk the policy
+    executed."""
     plt = pyplot()
     obs = torch.as_tensor(ep["obs"][:-1], dtype=torch.float32)
     z, phi = sarm.predict(obs)
@@ -219,33 +236,39 @@ def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
 
 
 def write_run_plots(run, cfg, spec, rollouts, policies, agents, sarm, norm):
-    """The plots of one run (curves.png, stage_coverage.png, rollout_values.png, toy_rollouts.png on the toy)
-    and the env's media of the last policy's best evaluation rollout (policy_rollout.gif on airpods).
-    rollouts, policies: {table row: episodes / policy}; agents: {method name: trained agent}, BC first."""
+    """The plots of one run (curves.png, stage_coverage.png, rollout_values.png, toy_rollouts.png on
+    the toy) and the env's media of the last policy's best evaluation rollout (policy_rollout.gif on
+    airpods).  rollouts, policies: {table row: episodes / policy};
+    agents: {method name: trained agent}, BC first."""
     plot_curves(os.path.join(run, "metrics.jsonl"), os.path.join(run, "curves.png"))
     plot_stage_coverage(rollouts, spec["stage_names"], os.path.join(run, "stage_coverage.png"))
     last, critic_of = list(rollouts)[-1], next((m for m in agents if m != "BC"), None)
     if critic_of:
-        plot_rollout_values(rollouts[last][0], sarm, agents[critic_of].head, norm, cfg.horizon, last,
-                            os.path.join(run, "rollout_values.png"))
+        plot_rollout_values(rollouts[last][0], sarm, agents[critic_of].head, norm, cfg.horizon,
+                            last, os.path.join(run, "rollout_values.png"))
     if cfg.env == "toy":                                            # BC trains no critic
         plot_toy_rollouts(rollouts, policies, agents[critic_of or "BC"].head, norm,
                           os.path.join(run, "toy_rollouts.png"),
-                          f"V_psi(s), key held ({critic_of} critic)" if critic_of else "V_psi untrained (BC only)")
-    if "media" in spec:                             # the last policy's best evaluation rollout, as a GIF
-        ep = max(rollouts[last], key=lambda e: (e["success"], int(e["flags"].sum()), -len(e["actions"])))
+                          f"V_psi(s), key held ({critic_of} critic)" if critic_of
+                          else "V_psi untrained (BC only)")
+    if "media" in spec:  # the last policy's best evaluation rollout, as a GIF
+        ep = max(rollouts[last],
+                 key=lambda e: (e["success"], int(e["flags"].sum()), -len(e["actions"])))
         t0 = time.time()
         media = spec["media"](ep, os.path.join(run, "policy_rollout.gif"), last)
-        print(f"[media] {media['gif']} ({media['frames']} frames, seed {ep['seed']}, {int(ep['flags'].sum())} stages "
-              f"reached) and {media['sheet']}, {time.time() - t0:.0f} s")
+        print(f"[media] {media['gif']} ({media['frames']} frames, seed {ep['seed']}, "
+              f"{int(ep['flags'].sum())} stages reached) and {media['sheet']}, "
+              f"{time.time() - t0:.0f} s")
 
 
 # ============================================================================ tables
 def table_columns(spec):
-    """Table main_airpods' layout: one column per stage, then Overall (end-to-end success) and Avg; + return."""
+    """Table main_airpods' layout: one column per stage, then Overall (end-to-end success)
+    and Avg; + return."""
     cols = [f"stage/{n}" for n in spec["stage_names"]] + ["success", "avg", "return"]
     names = {"success": "Overall", "avg": "Avg"}
-    return cols, ["method"] + [names.get(c, c.replace("stage/", "").replace("_", " ")) for c in cols]
+    return cols, ["method"] + [names.get(c, c.replace("stage/", "").replace("_", " "))
+                               for c in cols]
 
 
 def markdown_table(head, rows):
@@ -256,7 +279,8 @@ def markdown_table(head, rows):
 def write_table(results, spec, run, caption, stem="results"):
     cols, head = table_columns(spec)
     fmt = lambda c, v: f"{v:.2f}" if c == "return" else f"{100 * v:.0f}%"
-    text = markdown_table(head, [[name] + [fmt(c, r[c]) for c in cols] for name, r in results.items()])
+    text = markdown_table(head, [[name] + [fmt(c, r[c]) for c in cols]
+                                 for name, r in results.items()])
     print(f"\n{caption}\n{text}\n")
     if run:
         open(os.path.join(run, f"{stem}.md"), "w").write(f"{caption}\n\n{text}\n")
@@ -268,10 +292,10 @@ def write_table(results, spec, run, caption, stem="results"):
 
 
 def paired_table(all_results, seeds):
-    """Overall per seed, and each method's difference from the first row (BC; a table's full method) seed by
-    seed. Every method of a seed draws the same mini-batch stream (train.train_phase) and is evaluated on the
-    same episodes (rollouts.evaluate), so the difference is paired: its spread is what a claim "above the first
-    row" must beat.  Needs two or more seeds."""
+    """Overall per seed, and each method's difference from the first row (BC; a table's full method)
+    seed by seed. Every method of a seed draws the same mini-batch stream (train.train_phase) and is
+    evaluated on the same episodes (rollouts.evaluate), so the difference is paired: its spread is
+    what a claim "above the first row" must beat.  Needs two or more seeds."""
     names = list(all_results[0])
     pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
     ms = lambda x, sign="": f"{x.mean():{sign}.1f} ± {x.std(ddof=1):.1f}"
@@ -279,26 +303,30 @@ def paired_table(all_results, seeds):
     for i, n in enumerate(names):
         d = pct[n] - pct[names[0]]
         rows.append([n, " / ".join(f"{v:.0f}" for v in pct[n]), ms(pct[n]),
-                     "" if i == 0 else " / ".join(f"{x:+.0f}" for x in d), "" if i == 0 else ms(d, "+")])
-    return (f"Overall per seed {seeds} (%), and the paired difference from {names[0]}, seed by seed\n\n" +
-            markdown_table(["method", "Overall per seed", "mean ± std", f"− {names[0]} per seed", "mean ± std"], rows))
+                     "" if i == 0 else " / ".join(f"{x:+.0f}" for x in d),
+                     "" if i == 0 else ms(d, "+")])
+    return (f"Overall per seed {seeds} (%), and the paired difference from {names[0]}, "
+            f"seed by seed\n\n" + markdown_table(["method", "Overall per seed", "mean ± std",
+                                                  f"− {names[0]} per seed", "mean ± std"], rows))
 
 
 def paired_interval(d, level=0.95, resamples=10_000):
-    """The 95 % bootstrap interval over seeds of the mean paired difference d (one value per seed), by
-    scipy.stats.bootstrap's percentile method with a fixed seed; (nan, nan) under two seeds or no spread."""
+    """The 95 % bootstrap interval over seeds of the mean paired difference d (one value per seed),
+    by scipy.stats.bootstrap's percentile method with a fixed seed; (nan, nan) under two seeds or no
+    spread."""
     from scipy.stats import bootstrap
     d = np.asarray(d, float)
     if len(d) < 2 or np.all(d == d[0]):
         return (float(d[0]), float(d[0])) if len(d) >= 2 else (float("nan"), float("nan"))
-    ci = bootstrap((d,), np.mean, confidence_level=level, n_resamples=resamples, method="percentile",
-                   random_state=np.random.default_rng(0)).confidence_interval
+    ci = bootstrap((d,), np.mean, confidence_level=level, n_resamples=resamples,
+                   method="percentile", random_state=np.random.default_rng(0)).confidence_interval
     return float(ci.low), float(ci.high)
 
 
 def paired_interval_table(all_results, seeds):
-    """Each method's mean paired difference in Overall from the first row, with its 95 % bootstrap interval
-    over the seeds (paired_interval): a claim "above the first row" needs the interval above 0."""
+    """Each method's mean paired difference in Overall from the first row, with its 95 % bootstrap
+    interval over the seeds (paired_interval): a claim "above the first row" needs the interval
+    above 0."""
     names = list(all_results[0])
     pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
     rows = []
@@ -306,16 +334,17 @@ def paired_interval_table(all_results, seeds):
         d = pct[n] - pct[names[0]]
         lo, hi = paired_interval(d)
         rows.append([n, f"{d.mean():+.1f}", f"[{lo:+.1f}, {hi:+.1f}]"])
-    return (f"Paired difference in Overall from {names[0]} over seeds {seeds}, with its 95 % bootstrap interval "
-            f"(scipy.stats.bootstrap, percentile, 10,000 resamples)\n\n"
+    return (f"Paired difference in Overall from {names[0]} over seeds {seeds}, with its 95 % "
+            f"bootstrap interval (scipy.stats.bootstrap, percentile, 10,000 resamples)\n\n"
             + markdown_table(["method", f"− {names[0]}, points", "95 % interval"], rows))
 
 
-def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None, title=""):
+def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None,
+                    title=""):
     """Mean +- sample std over seeds, one row per method (the README table); with each seed's
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
-    Writes <stem>.md, <stem>.csv (the per-seed values) and <stem>.json in out_dir.  groups {row: family}:
-    a family's heading row goes before its first row (Table main_airpods' layout)."""
+    Writes <stem>.md, <stem>.csv (the per-seed values) and <stem>.json in out_dir.  groups
+    {row: family}: a family's heading row goes before its first row (Table main_airpods' layout)."""
     cols, head = table_columns(spec)
     rows, seen = [], set()
     for name in all_results[0]:
@@ -327,53 +356,62 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
         for c in cols:
             x = np.array([r[name][c] for r in all_results]) * (1 if c == "return" else 100)
             sd = x.std(ddof=1) if len(x) > 1 else 0.0
-            cells.append(f"{x.mean():.2f} ± {sd:.2f}" if c == "return" else f"{x.mean():.0f} ± {sd:.0f}%")
+            cells.append(f"{x.mean():.2f} ± {sd:.2f}" if c == "return"
+                         else f"{x.mean():.0f} ± {sd:.0f}%")
         rows.append(cells)
-    text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} evaluation episodes each"
-            f"\n\n{markdown_table(head, rows)}")
+    text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} "
+            f"evaluation episodes each\n\n{markdown_table(head, rows)}")
     if len(all_results) > 1:
-        text += "\n\n" + paired_table(all_results, seeds) + "\n\n" + paired_interval_table(all_results, seeds)
+        text += "\n\n" + paired_table(all_results, seeds) + "\n\n" + \
+            paired_interval_table(all_results, seeds)
     dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]
         names = list(next(iter(dist[0].values())))
         from airpods_env import DISTURBANCE_LABELS  # only AirPods runs have disturbance tables
         drows = [q2_row(DISTURBANCE_LABELS[fam],
-                        {k: tuple(sum(d[fam][k][c] for d in dist) for c in ("n_recovered", "n_fired")) for k in names})
+                        {k: tuple(sum(d[fam][k][c] for d in dist)
+                                  for c in ("n_recovered", "n_fired")) for k in names})
                  for fam in dist[0]]
-        text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), recovered/fired pooled over seeds "
-                 f"{seeds}\n\n{markdown_table(['Disturbance', *names, 'Δ'], drows)}")
+        text += (f"\n\nRecovery under disturbance (Table q2_disturbance layout), "
+                 f"recovered/fired pooled over seeds {seeds}\n\n"
+                 f"{markdown_table(['Disturbance', *names, 'Δ'], drows)}")
     print(f"\n{text}")
     os.makedirs(out_dir, exist_ok=True)
     open(os.path.join(out_dir, f"{stem}.md"), "w").write(text + "\n")
     with open(os.path.join(out_dir, f"{stem}.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["seed"] + head)
-        w.writerows([[sd, name] + [r[name][c] for c in cols] for sd, r in zip(seeds, all_results) for name in r])
-    json.dump({"seeds": list(seeds), "results": all_results}, open(os.path.join(out_dir, f"{stem}.json"), "w"),
-              indent=2)
+        w.writerows([[sd, name] + [r[name][c] for c in cols]
+                     for sd, r in zip(seeds, all_results) for name in r])
+    json.dump({"seeds": list(seeds), "results": all_results},
+              open(os.path.join(out_dir, f"{stem}.json"), "w"), indent=2)
     return text
 
 
 def summarize_dir(base):
-    """`evaluate.py summarize DIR`: the seeds table of finished runs DIR/s<seed>/ (run separately, e.g. in parallel)."""
-    runs = sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
-                  and os.path.exists(os.path.join(base, d, "results.json"))) if os.path.isdir(base) else []
+    """`evaluate.py summarize DIR`: the seeds table of finished runs DIR/s<seed>/ (run separately,
+    e.g. in parallel)."""
+    runs = (sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
+                   and os.path.exists(os.path.join(base, d, "results.json")))
+            if os.path.isdir(base) else [])
     if not runs:
         raise FileNotFoundError(f"{base} has no finished runs s<seed>/results.json")
     return summarize_runs([os.path.join(base, d) for d in runs], base)
 
 
-# fields that do not name a variant: where and how a run ran, and the Table q2 trials, which train nothing
+# fields that do not name a variant: where and how a run ran, and the Table q2 trials,
+# which train nothing
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
 def summarize_runs(seed_groups, out_dir):
-    """`evaluate.py summarize RUN[,RUN ...]` per seed: the seeds table of runs made one method per folder.  Each
-    argument is one seed: its folders' results.json rows are merged, in the order given.  A row name met again
-    keeps both: identical results (an offline phase re-evaluated in a resumed copy) are kept once; otherwise the
-    later one is named by the config fields in which its run differs from the earlier one's (e.g. "FlowDPG (offline)
-    [alpha=0.0]").  Every seed must give the same rows, and its folders the same seed, env, task and episodes."""
+    """`evaluate.py summarize RUN[,RUN ...]` per seed: the seeds table of runs made one method per
+    folder.  Each argument is one seed: its folders' results.json rows are merged, in the order
+    given.  A row name met again keeps both: identical results (an offline phase re-evaluated in a
+    resumed copy) are kept once; otherwise the later one is named by the config fields in which its
+    run differs from the earlier one's (e.g. "FlowDPG (offline) [alpha=0.0]").  Every seed must give
+    the same rows, and its folders the same seed, env, task and episodes."""
     per_seed, seeds, env_of = [], [], None
     for group in seed_groups:
         merged, origin, seed = {}, {}, None
@@ -384,12 +422,16 @@ def summarize_runs(seed_groups, out_dir):
             try:
                 cfg, res = (json.load(open(q)) for q in paths)
             except json.JSONDecodeError as e:
-                raise ValueError(f"{d}: config.json or results.json is not valid JSON ({e})") from None
-            key = (cfg["env"], cfg.get("task", "standard"), cfg.get("obs", "state"), cfg["eval_episodes"])
+                raise ValueError(f"{d}: config.json or results.json "
+                                 f"is not valid JSON ({e})") from None
+            key = (cfg["env"], cfg.get("task", "standard"), cfg.get("obs", "state"),
+                   cfg["eval_episodes"])
             if seed is not None and cfg["seed"] != seed:
-                raise ValueError(f"{group}: one argument is one seed, but {d} has seed {cfg['seed']}, not {seed}")
+                raise ValueError(f"{group}: one argument is one seed, but {d} has seed "
+                                 f"{cfg['seed']}, not {seed}")
             if env_of is not None and key != env_of[0]:
-                raise ValueError(f"{d} is {key} (env, task, obs, evaluation episodes), {env_of[1]} is {env_of[0]}")
+                raise ValueError(f"{d} is {key} (env, task, obs, evaluation episodes), "
+                                 f"{env_of[1]} is {env_of[0]}")
             seed, env_of = cfg["seed"], env_of or (key, d)
             for name, r in res.items():
                 if name in merged and merged[name] == r:
@@ -401,7 +443,8 @@ def summarize_runs(seed_groups, out_dir):
                     name = f"{name} [{', '.join(diff) or os.path.basename(os.path.normpath(d))}]"
                 merged[name], origin[name] = r, cfg
         if per_seed and list(merged) != list(per_seed[0]):
-            raise ValueError(f"seed {seed} has the rows {list(merged)}, seed {seeds[0]} has {list(per_seed[0])}")
+            raise ValueError(f"seed {seed} has the rows {list(merged)}, "
+                             f"seed {seeds[0]} has {list(per_seed[0])}")
         per_seed.append(merged)
         seeds.append(seed)
     (env, task, obs, n_eval), _ = env_of
@@ -411,8 +454,8 @@ def summarize_runs(seed_groups, out_dir):
 
 
 def q2_row(label, cells):
-    """One row of Table q2_disturbance: cells = {policy: (recovered, fired)}, then Δ = +Online − Offline
-    ("-" where either is missing or never fired)."""
+    """One row of Table q2_disturbance: cells = {policy: (recovered, fired)}, then
+    Δ = +Online − Offline ("-" where either is missing or never fired)."""
     pct = lambda rec, fired: f"{100 * rec / fired:.0f}% ({rec}/{fired})" if fired else "-"
     (ra, fa), (rb, fb) = cells.get("Offline", (0, 0)), cells.get("+Online", (0, 0))
     delta = f"{100 * (rb / fb - ra / fa):+.0f}%" if fa and fb else "-"
@@ -420,24 +463,29 @@ def q2_row(label, cells):
 
 
 def write_disturbance_table(out, seed, n, run):
-    """Table q2_disturbance from out = {family: {policy: eval results}} (rollouts.disturbance_table):
-    printed, and saved as disturbance.{md,csv,json} in run."""
+    """Table q2_disturbance from out = {family: {policy: eval results}}
+    (rollouts.disturbance_table): printed, and saved as disturbance.{md,csv,json} in run."""
     names = list(next(iter(out.values())))
     from airpods_env import DISTURBANCE_LABELS  # only AirPods runs have disturbance tables
-    rows = [q2_row(DISTURBANCE_LABELS[fam], {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
-            + [" / ".join(f"{res[k].get('n_stage_recovered', '-')}/{res[k]['n_fired']}" for k in names)]
-            + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)] for fam, res in out.items()]
+    rows = [q2_row(DISTURBANCE_LABELS[fam],
+                   {k: (res[k]["n_recovered"], res[k]["n_fired"]) for k in names})
+            + [" / ".join(f"{res[k].get('n_stage_recovered', '-')}/{res[k]['n_fired']}"
+                          for k in names)]
+            + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)]
+            for fam, res in out.items()]
     head = ["Disturbance", *names, "Δ", f"stage re-reached ({' / '.join(names)})",
             f"success over all {n} trials ({' / '.join(names)})"]
-    text = (f"Recovery rates (Table q2_disturbance layout): success among the trials in which the disturbance "
-            f"fired (recovered/fired), {n} trials per family, seed {seed}; 'stage re-reached': the undone stage "
-            f"(adapt_grasp: the next one) was reached again after the disturbance\n\n{markdown_table(head, rows)}")
+    text = (f"Recovery rates (Table q2_disturbance layout): success among the trials in which the "
+            f"disturbance fired (recovered/fired), {n} trials per family, seed {seed}; "
+            f"'stage re-reached': the undone stage (adapt_grasp: the next one) was reached again "
+            f"after the disturbance\n\n{markdown_table(head, rows)}")
     print(f"\n{text}\n")
     open(os.path.join(run, "disturbance.md"), "w").write(text + "\n")
     cols = ("recovery", "n_recovered", "n_stage_recovered", "n_fired", "success")
     with open(os.path.join(run, "disturbance.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["disturbance"] + [f"{k} {c}" for k in names for c in cols])
-        w.writerows([[fam] + [res[k].get(c, "") for k in names for c in cols] for fam, res in out.items()])
+        w.writerows([[fam] + [res[k].get(c, "") for k in names for c in cols]
+                     for fam, res in out.items()])
     json.dump(out, open(os.path.join(run, "disturbance.json"), "w"), indent=2)
     return out

@@ -6,33 +6,35 @@ demonstrations are bimodal. Three sequential stages (so SARM has something to le
 
     stage 1  key   : touch the key (it then rides with the agent)
     stage 2  gate  : carry the key past the block (y > GATE_Y after stage 1)
-    stage 3  goal  : reach the goal disc (centre (0, 0.85), radius 0.2, against the top wall) with stages
-                     1-2 done  -> success, terminated
+    stage 3  goal  : reach the goal disc (centre (0, 0.85), radius 0.2, against the top wall) with
+                     stages 1-2 done  -> success, terminated
 
-Time limit MAX_STEPS; reaching it without success ends the episode too (``truncated`` is True; time is
-in the observation, so the trainer treats it as terminal).
+Time limit MAX_STEPS; reaching it without success ends the episode too (``truncated`` is True; time
+is in the observation, so the trainer treats it as terminal).
 
-Gymnasium API: ``ToyEnv`` is a ``gymnasium.Env``; importing this module registers it as ``flowdpg/Toy-v0``, so
-``gymnasium.make("flowdpg/Toy-v0")`` works (no TimeLimit wrapper: the env truncates at max_steps itself).
-reset(seed=, options=) seeds Gymnasium's ``self.np_random`` (the same stream as ``np.random.default_rng(seed)``;
-an unseeded reset continues that stream) and returns (obs, info); step(a) returns (obs, reward float,
-terminated, truncated, info). ``render()`` returns a top view, uint8 (RENDER_SIZE, RENDER_SIZE, 3), drawn by
-a small numpy rasteriser (goal disc, block, key, agent); "rgb_array" is the only render mode, and render()
-returns the frame for render_mode=None too.
+Gymnasium API: ``ToyEnv`` is a ``gymnasium.Env``; importing this module registers it as
+``flowdpg/Toy-v0``, so ``gymnasium.make("flowdpg/Toy-v0")`` works (no TimeLimit wrapper: the env
+truncates at max_steps itself). reset(seed=, options=) seeds Gymnasium's ``self.np_random`` (the
+same stream as ``np.random.default_rng(seed)``; an unseeded reset continues that stream) and returns
+(obs, info); step(a) returns (obs, reward float, terminated, truncated, info). ``render()`` returns
+a top view, uint8 (RENDER_SIZE, RENDER_SIZE, 3), drawn by a small numpy rasteriser (goal disc,
+block, key, agent); "rgb_array" is the only render mode, and render() returns the frame for
+render_mode=None too.
 
 Spaces (gymnasium.spaces.Box):
-    action  a in [-1, 1]^2: commanded velocity / V_MAX. Each control step of DT seconds sets the body
-            velocity to V_MAX * clip(a) and advances pymunk by SUBSTEPS substeps.
-    obs     o = [agent_x, agent_y, key_x, key_y, t / MAX_STEPS]  (5,). The privileged stage is not in it,
-            but it is inferable: a held key sits on the agent.
+    action  a in [-1, 1]^2: commanded velocity / V_MAX. Each control step of DT seconds sets the
+            body velocity to V_MAX * clip(a) and advances pymunk by SUBSTEPS substeps.
+    obs     o = [agent_x, agent_y, key_x, key_y, t / MAX_STEPS]  (5,). The privileged stage is not
+            in it, but it is inferable: a held key sits on the agent.
 
-Analytical value (for the gradient checks, ``analytic_q``). In free motion (no contact) the dynamics are
-linear: p_{k+1} = p_k + STEP * a_k with STEP = V_MAX * DT, so the position after an H-step chunk is
-p_H = p_0 + STEP * sum_k a_k in closed form (``chunk_end_position``). The chunk value is defined as
-Q_an(o, a) = -min_j ||p_H - w_j||^2 over the current stage's way-points w_j: the key (one mode), the two
-gate way-points left/right of the block (two modes: the multimodal setting), the goal (one mode). Its
-gradient is closed-form: dQ/da_k = -2 STEP (p_H - w_j*). ``tests/test_toy_env.py`` checks that pymunk
-agrees with the closed form in free motion, and that it does not claim to where the block is hit.
+Analytical value (for the gradient checks, ``analytic_q``). In free motion (no contact) the dynamics
+are linear: p_{k+1} = p_k + STEP * a_k with STEP = V_MAX * DT, so the position after an H-step chunk
+is p_H = p_0 + STEP * sum_k a_k in closed form (``chunk_end_position``). The chunk value is defined
+as Q_an(o, a) = -min_j ||p_H - w_j||^2 over the current stage's way-points w_j: the key (one mode),
+the two gate way-points left/right of the block (two modes: the multimodal setting), the goal (one
+mode). Its gradient is closed-form: dQ/da_k = -2 STEP (p_H - w_j*). ``tests/test_toy_env.py`` checks
+that pymunk agrees with the closed form in free motion, and that it does not claim to where the
+block is hit.
 """
 from dataclasses import dataclass
 
@@ -74,7 +76,8 @@ class DemoConfig:
 
 
 def privileged_progress(agent, key, stages):
-    """phi in [0, 1]: 1 - (remaining way-point path length) / 3.  Used only to annotate SARM data."""
+    """phi in [0, 1]: 1 - (remaining way-point path length) / 3.  Used only to annotate SARM
+    data."""
     agent, key = np.asarray(agent), np.asarray(key)
     goal = np.asarray(GOAL)
     gates = [np.asarray(g) for g in GATE_WAYPOINTS]
@@ -83,14 +86,16 @@ def privileged_progress(agent, key, stages):
     elif stages[0]:
         rem = min(np.linalg.norm(agent - g) + np.linalg.norm(g - goal) for g in gates)
     else:
-        rem = np.linalg.norm(agent - key) + min(np.linalg.norm(key - g) + np.linalg.norm(g - goal) for g in gates)
+        rem = np.linalg.norm(agent - key) + min(np.linalg.norm(key - g) + np.linalg.norm(g - goal)
+                                                for g in gates)
     if stages[2]:
         rem = 0.0
     return float(np.clip(1.0 - rem / 3.0, 0.0, 1.0))
 
 
 class ToyEnv(gymnasium.Env):
-    """Gymnasium env: reset(seed=, options=) -> (obs, info); step(a) -> (obs, r, terminated, truncated, info).
+    """Gymnasium env: reset(seed=, options=) -> (obs, info);
+    step(a) -> (obs, r, terminated, truncated, info).
 
     The env's own reward is an oracle version of Eq. (chunkreward) per step (privileged progress
     difference + 1 per stage advance + 5 on success / -1 on timeout); training uses SARM instead.
@@ -100,9 +105,11 @@ class ToyEnv(gymnasium.Env):
 
     def __init__(self, max_steps=MAX_STEPS, render_mode=None):
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
         self.max_steps, self.render_mode = max_steps, render_mode
-        self.observation_space = Box(np.array([-1, -1, -1, -1, 0], np.float32), np.array([1, 1, 1, 1, 1], np.float32))
+        self.observation_space = Box(np.array([-1, -1, -1, -1, 0], np.float32),
+                                     np.array([1, 1, 1, 1, 1], np.float32))
         self.action_space = Box(-np.ones(2, np.float32), np.ones(2, np.float32))
         self.space = None
 
@@ -134,7 +141,7 @@ class ToyEnv(gymnasium.Env):
 
     # ---------------------------------------------------------------- API
     def reset(self, seed=None, options=None):
-        super().reset(seed=seed)              # Gymnasium seeding: self.np_random = default_rng(seed)'s stream
+        super().reset(seed=seed)  # Gymnasium seeding: self.np_random = default_rng(seed)'s stream
         rng = self.np_random
         start = np.array([rng.uniform(-0.3, 0.3), -0.85])
         self.key_home = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.55, -0.45)])
@@ -158,7 +165,8 @@ class ToyEnv(gymnasium.Env):
 
     def _info(self):
         return {"stage": int(self.stages.sum()), "stage_flags": self.stages.copy(),
-                "success": bool(self.stages[2]), "progress": privileged_progress(self.agent, self.key, self.stages),
+                "success": bool(self.stages[2]),
+                "progress": privileged_progress(self.agent, self.key, self.stages),
                 "collisions": self.collisions}
 
     def step(self, action):
@@ -187,12 +195,14 @@ class ToyEnv(gymnasium.Env):
         return self._obs(), float(r), terminated, truncated, info
 
     def render(self):
-        """Top view, RGB uint8 (RENDER_SIZE, RENDER_SIZE, 3), row 0 at the top wall (y = +1): the goal disc,
-        the block, the key (its touch disc, KEY_RADIUS - AGENT_RADIUS) and the agent, painted in that order."""
+        """Top view, RGB uint8 (RENDER_SIZE, RENDER_SIZE, 3), row 0 at the top wall (y = +1): the
+        goal disc, the block, the key (its touch disc, KEY_RADIUS - AGENT_RADIUS) and the agent,
+        painted in that order."""
         if self.space is None:
             raise RuntimeError("call reset() before render()")
-        c = (np.arange(RENDER_SIZE) + 0.5) * (2 * ARENA / RENDER_SIZE) - ARENA   # pixel centres, world units
-        x, y = c[None, :], -c[:, None]                   # (1, W) column x, (H, 1) row y (y up, row 0 on top)
+        # pixel centres, world units
+        c = (np.arange(RENDER_SIZE) + 0.5) * (2 * ARENA / RENDER_SIZE) - ARENA
+        x, y = c[None, :], -c[:, None]   # (1, W) column x, (H, 1) row y (y up, row 0 on top)
         img = np.empty((RENDER_SIZE, RENDER_SIZE, 3), np.uint8)
         img[:] = RENDER_COLOURS["background"]
 
@@ -206,9 +216,10 @@ class ToyEnv(gymnasium.Env):
         return img
 
     def _slide(self, vel):
-        """Velocity control with contacts: pymunk integrates positions with the velocity we set before it
-        solves contacts, so the commanded velocity's component into each current contact is removed (the
-        agent slides along walls instead of tunnelling).  In free motion vel is returned unchanged."""
+        """Velocity control with contacts: pymunk integrates positions with the velocity we set
+        before it solves contacts, so the commanded velocity's component into each current contact
+        is removed (the agent slides along walls instead of tunnelling).  In free motion vel is
+        returned unchanged."""
         normals = []
 
         def visit(arb):
@@ -222,7 +233,8 @@ class ToyEnv(gymnasium.Env):
 
     def _update_stages(self):
         p = self.agent
-        if not self.stages[0] and (self._key_touched or np.linalg.norm(p - self.key_home) < KEY_RADIUS):
+        if not self.stages[0] and (self._key_touched
+                                   or np.linalg.norm(p - self.key_home) < KEY_RADIUS):
             self.stages[0] = True
         if self.stages[0] and not self.stages[1] and p[1] > GATE_Y:
             self.stages[1] = True
@@ -232,14 +244,16 @@ class ToyEnv(gymnasium.Env):
 
 # -------------------------------------------------------------------- scripted demonstrator
 def demo_plan(obs, rng):
-    """Way-points of one demonstration: key, then around the block on a random side, then the goal."""
+    """Way-points of one demonstration: key, then around the block on a random side, then the
+    goal."""
     side = rng.choice([-1.0, 1.0])
-    return [np.array(obs[2:4]), np.array([0.7 * side, -0.25]), np.array([0.7 * side, GATE_WAYPOINTS[1][1]]),
-            np.array(GOAL)]
+    return [np.array(obs[2:4]), np.array([0.7 * side, -0.25]),
+            np.array([0.7 * side, GATE_WAYPOINTS[1][1]]), np.array(GOAL)]
 
 
 def run_demo(env, seed, cfg=DemoConfig()):
-    """One scripted episode -> dict of arrays (obs (L+1,5), actions (L,2), stage (L+1,), progress, success)."""
+    """One scripted episode -> dict of arrays (obs (L+1,5), actions (L,2), stage (L+1,), progress,
+    success)."""
     rng = np.random.default_rng(seed + 10_000)
     obs, info = env.reset(seed=seed)
     plan, wp = demo_plan(obs, rng), 0
@@ -258,8 +272,9 @@ def run_demo(env, seed, cfg=DemoConfig()):
         Z.append(info["stage"])
         P.append(info["progress"])
         done = term or trunc
-    return {"obs": np.array(O, np.float32), "actions": np.array(A, np.float32), "stage": np.array(Z),
-            "progress": np.array(P, np.float32), "success": bool(info["success"])}
+    return {"obs": np.array(O, np.float32), "actions": np.array(A, np.float32),
+            "stage": np.array(Z), "progress": np.array(P, np.float32),
+            "success": bool(info["success"])}
 
 
 def generate_demos(n_episodes, seed=0, cfg=DemoConfig()):
@@ -269,7 +284,8 @@ def generate_demos(n_episodes, seed=0, cfg=DemoConfig()):
 
 # -------------------------------------------------------------------- analytical value
 def chunk_end_position(p0, a_chunk):
-    """Closed-form free-motion end point p_H = p_0 + STEP * sum_k a_k.  p0 (..., 2), a_chunk (..., H, 2)."""
+    """Closed-form free-motion end point p_H = p_0 + STEP * sum_k a_k.
+    p0 (..., 2), a_chunk (..., H, 2)."""
     return p0 + STEP * a_chunk.sum(dim=-2)
 
 
@@ -291,7 +307,8 @@ def stage_waypoints(obs):
 
 
 def analytic_q(obs, a_chunk):
-    """Q_an(o, a) = -min_j ||p_H(o, a) - w_j||^2 (B,), differentiable in a_chunk (B, H, 2) (raw action units)."""
+    """Q_an(o, a) = -min_j ||p_H(o, a) - w_j||^2 (B,), differentiable in a_chunk (B, H, 2)
+    (raw action units)."""
     p_end = chunk_end_position(obs[:, 0:2], a_chunk)
     d2 = ((p_end.unsqueeze(1) - stage_waypoints(obs)) ** 2).sum(-1)
     return -d2.min(dim=1).values
@@ -307,5 +324,6 @@ def analytic_q_grad(obs, a_chunk):
 
 
 # -------------------------------------------------------------------- Gymnasium registration
-if ENV_ID not in gymnasium.registry:    # idempotent: a second import or importlib.reload() registers nothing new
+# idempotent: a second import or importlib.reload() registers nothing new
+if ENV_ID not in gymnasium.registry:
     gymnasium.register(ENV_ID, entry_point=f"{__name__}:ToyEnv")
