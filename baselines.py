@@ -30,8 +30,8 @@ BaselineConfig; the paper gives none, so each default is the cited paper's / ref
 one exists, else ours (marked "ours").
 
 Interface (train.py): the table BASELINES (and METHODS, FAMILY, FROZEN_BASE read from it),
-BaselineConfig, make_extra, actor_update, sample_chunk; make_recap_actor builds RECAP's
-(S + 2)-input actor; extra_state_dict / load_extra_state checkpoint `extra`.
+BaselineConfig, make_modules, actor_update, sample_chunk; make_recap_actor builds RECAP's
+(S + 2)-input actor; modules_state_dict / load_modules_state checkpoint them.
 """
 import copy
 import math
@@ -42,7 +42,7 @@ import torch
 import torch.nn as nn
 
 from dit import VelocityField, euler_integrate, sample_actions
-from flowdpg import bcast, check_chunk_shapes, flow_terms, q_gradient, sq_norm
+from flowdpg import check_chunk_shapes, flow_terms, per_chunk, q_gradient, sq_norm
 from iql import ema_update, mlp
 
 
@@ -93,7 +93,7 @@ class BaselineConfig:
     qam_inv_temp: float = 0.3        # inverse temperature on grad_a Q (QAM's inv_temp)
     qam_train_base: bool = True      # True: base = EMA of a BC flow trained alongside
                                      # (QAM's slow actor and its target); False: base = frozen
-                                     # copy of the actor given to make_extra
+                                     # copy of the actor given to make_modules
     qam_base_ema: float = 0.005      # EMA rate of the base toward that BC flow (QAM: tau 0.005)
     qam_clip_adj: bool = True        # grad_a Q taken through clip(x_1, -1, 1) (QAM's clip_adj)
     qam_target_critic: bool = True   # grad of the EMA-target twin minimum (QAM's use_target_grad);
@@ -173,15 +173,15 @@ def weighted_fm_loss(v, s, x1, w=None, mu_cons=0.0):
     per = sq_norm(f["v_t"] - f["u_t"])
     bc = per.mean()
     if mu_cons > 0:
-        per = per + mu_cons * sq_norm(f["x_t"] + (1 - bcast(f["t"])) * f["v_t"] - x1)
+        per = per + mu_cons * sq_norm(f["x_t"] + (1 - per_chunk(f["t"])) * f["v_t"] - x1)
     loss = per.mean() if w is None else (w.detach() * per).mean()
     return loss, bc
 
 
 @torch.no_grad()
-def advantage(head, s, a):
+def advantage(critic, s, a):
     """A(s, a) = min_i Q_phi_i(s, a) - V_psi(s) from the shared IQL head, without a graph."""
-    return head.q_min(s, a) - head.value(s)
+    return critic.q_min(s, a) - critic.value(s)
 
 
 # ============================================================================ value-conditioning
@@ -207,7 +207,7 @@ def rabc_weights(delta, mu, sigma, kappa, eps=1e-6):
                        torch.where(delta >= 0, soft, torch.zeros_like(delta)))
 
 
-def rabc_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def rabc_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """RA-BC (Chen et al. 2025, SARM, Eqs. 8-9): flow-matching BC with per-sample weights from the
     SARM progress delta r = phi_next - phi over the chunk, normalised to mean 1 over the batch
     (lerobot's RABCWeights), i.e. L = sum_i w_i l_i / sum_i w_i.
@@ -216,7 +216,7 @@ def rabc_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip
     rather than the paper's 0.01, tuned for 30 fps folding; plain flow matching (mu_cons = 0); the
     critic is not used."""
     delta = (batch["phi_next"] - batch["phi"]).detach()
-    mu, sigma = rabc_update_stats(extra["stats"], delta, bcfg.rabc_eps)
+    mu, sigma = rabc_update_stats(modules["stats"], delta, bcfg.rabc_eps)
     kappa = mu if bcfg.rabc_kappa is None else bcfg.rabc_kappa
     w = rabc_weights(delta, mu, sigma, kappa, bcfg.rabc_eps)
     loss, bc = weighted_fm_loss(actor, batch["s"], batch["a"],
@@ -233,7 +233,7 @@ def awr_weights(adv, beta, w_max):
     return torch.exp((adv / beta).clamp(max=math.log(w_max)))
 
 
-def awr_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def awr_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """AWR (Peng et al. 2019): the policy step pi <- argmax E_D[log pi(a|s) exp(A(s, a) / beta)]
     (Alg. 1), in IQL's form (Kostrikov et al. 2021, policy extraction: A = Q(s, a) - V(s), weights
     clipped), with the log-likelihood replaced by the flow-matching loss: L = mean_i w_i
@@ -241,7 +241,7 @@ def awr_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
     shared IQL head (no gradient into it).
     Choices: beta = 1/3 and w_max = 100 are IQL's (inverse temperature 3, clip 100); weights are
     not batch-normalised (IQL: mean_i w_i l_i); plain flow matching (mu_cons = 0)."""
-    adv = advantage(head, batch["s"], batch["a"])
+    adv = advantage(critic, batch["s"], batch["a"])
     w = awr_weights(adv, bcfg.awr_beta, bcfg.awr_w_max)
     loss, bc = weighted_fm_loss(actor, batch["s"], batch["a"], w, bcfg.mu_cons)
     gn = step(opt_actor, loss, grad_clip)
@@ -287,7 +287,7 @@ def recap_velocity(actor, x, t, s, w):
     return (1 - w) * actor(x, t, recap_state(s, zero, zero)) + w * v_good
 
 
-def recap_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def recap_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """RECAP (pi*0.6, Physical Intelligence 2025): advantage-conditioned policy extraction, the
     objective E_D[log pi(a | I, s) + alpha log pi(a | s)] (alpha set here by p_drop) with the binary
     improvement indicator I = 1[A > eps_adv], here as flow matching of
@@ -297,7 +297,7 @@ def recap_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_cli
     text token; A = min Q - V from the shared IQL head (pi*0.6 uses its own distributional value
     function and n-step returns); eps_adv defaults to the batch 70% quantile (pi*0.6 sets it per
     task so ~30% is positive); p_drop 0.3 and w = 1 are ours; plain flow matching (mu_cons = 0)."""
-    adv = advantage(head, batch["s"], batch["a"])
+    adv = advantage(critic, batch["s"], batch["a"])
     ind, eps = recap_indicator(adv, bcfg.recap_eps_adv, bcfg.recap_pos_frac)
     s_cond, known = recap_training_state(batch["s"], ind, bcfg.recap_p_drop)
     loss, bc = weighted_fm_loss(actor, s_cond, batch["a"], None, bcfg.mu_cons)
@@ -314,18 +314,18 @@ def frozen_chunk(actor, s, x0, T):
         return euler_integrate(actor, s, x0, T)
 
 
-def dsrl_noise(actor, extra, s, bcfg):
+def dsrl_noise(actor, modules, s, bcfg):
     """pi_w(s) = noise_scale * tanh(MLP(s)) as a (B, H, A) latent noise for the frozen flow."""
-    return bcfg.dsrl_noise_scale * torch.tanh(extra["noise_actor"](s)).view(-1, actor.cfg.horizon,
+    return bcfg.dsrl_noise_scale * torch.tanh(modules["noise_actor"](s)).view(-1, actor.cfg.horizon,
                                                                             actor.cfg.action_dim)
 
 
-def dsrl_q_w(extra, s, w):
+def dsrl_q_w(modules, s, w):
     """Latent-noise critic Q_w(s, w): (B,)."""
-    return extra["noise_critic"](torch.cat([s, w.flatten(1)], dim=-1)).squeeze(-1)
+    return modules["noise_critic"](torch.cat([s, w.flatten(1)], dim=-1)).squeeze(-1)
 
 
-def dsrl_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def dsrl_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """DSRL, noise-aliased form (Wagenmaker et al. 2025, DSRL-NA): RL in the latent-noise space of
     the frozen flow.  Q_w(s, w) regresses Q(s, clip(ODE(s, w))) (min of the IQL twins, no gradient
     through the ODE or the critic); the noise actor maximises Q_w(s, pi_w(s)); deployment runs the
@@ -336,28 +336,28 @@ def dsrl_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip
     it); one Q_w network, not an ensemble."""
     s, B = batch["s"], batch["s"].shape[0]
     with torch.no_grad():
-        w_pi = dsrl_noise(actor, extra, s, bcfg)
+        w_pi = dsrl_noise(actor, modules, s, bcfg)
         rand_half = (torch.arange(B, device=s.device) < B // 2).view(-1, 1, 1)
         w = torch.where(rand_half, torch.randn_like(w_pi), w_pi)
-        target = head.q_min(s, frozen_chunk(actor, s, w, ode_steps).clamp(-1.0, 1.0))
-    loss_c = (dsrl_q_w(extra, s, w) - target).pow(2).mean()
-    gn_c = step(extra["opt_noise_critic"], loss_c, grad_clip)
-    loss = -dsrl_q_w(extra, s, dsrl_noise(actor, extra, s, bcfg)).mean()
-    gn = step(extra["opt_noise_actor"], loss, grad_clip)
+        target = critic.q_min(s, frozen_chunk(actor, s, w, ode_steps).clamp(-1.0, 1.0))
+    loss_c = (dsrl_q_w(modules, s, w) - target).pow(2).mean()
+    gn_c = step(modules["opt_noise_critic"], loss_c, grad_clip)
+    loss = -dsrl_q_w(modules, s, dsrl_noise(actor, modules, s, bcfg)).mean()
+    gn = step(modules["opt_noise_actor"], loss, grad_clip)
     return {"actor/loss": loss.item(), "actor/grad_norm": gn,
             "actor/noise_critic_loss": loss_c.item(), "actor/noise_critic_grad_norm": gn_c,
             "actor/q_policy": target[B // 2:].mean().item(),
             "actor/noise_norm": sq_norm(w_pi).sqrt().mean().item()}
 
 
-def pld_chunk(extra, s, a_base, bcfg):
+def pld_chunk(modules, s, a_base, bcfg):
     """a = clip(a_base + xi tanh(delta_phi(s, a_base)), -1, 1) -> (a, residual xi tanh(delta))."""
-    res = bcfg.pld_scale * torch.tanh(extra["residual"](torch.cat([s, a_base.flatten(1)],
+    res = bcfg.pld_scale * torch.tanh(modules["residual"](torch.cat([s, a_base.flatten(1)],
                                                                    dim=-1))).view_as(a_base)
     return (a_base + res).clamp(-1.0, 1.0), res
 
 
-def pld_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def pld_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """PLD (Xiao et al. 2025), the residual-RL stage: a lightweight residual actor on top of the
     frozen flow, a = clip(a_base + xi tanh(delta(s, a_base)), -1, 1), a_base = ODE(s, x0) detached,
     x0 ~ N(0, I); delta is trained off-policy to maximise min_i Q_i(s, a) (DPG through the small MLP
@@ -368,32 +368,32 @@ def pld_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
     (SFT) is not part of this baseline."""
     s = batch["s"]
     a_base = frozen_chunk(actor, s, torch.randn_like(batch["a"]), ode_steps)
-    a, res = pld_chunk(extra, s, a_base, bcfg)
-    q = head.q_min(s, a)
+    a, res = pld_chunk(modules, s, a_base, bcfg)
+    q = critic.q_min(s, a)
     loss = -q.mean() + bcfg.pld_penalty * sq_norm(res).mean()
-    gn = step(extra["opt_residual"], loss, grad_clip)
+    gn = step(modules["opt_residual"], loss, grad_clip)
     with torch.no_grad():
-        q_base = head.q_min(s, a_base.clamp(-1.0, 1.0))
+        q_base = critic.q_min(s, a_base.clamp(-1.0, 1.0))
     return {"actor/loss": loss.item(), "actor/grad_norm": gn, "actor/q_policy": q.mean().item(),
             "actor/q_base": q_base.mean().item(),
             "actor/residual_norm": sq_norm(res).sqrt().mean().item()}
 
 
-def rlt_token(actor, extra, s):
+def rlt_token(actor, modules, s):
     """z = enc(e(s)), e = the frozen VelocityField's state embedding s_embed (dit.py), read
     without a graph."""
     with torch.no_grad():
         e = actor.s_embed(s)
-    return extra["encoder"](e)
+    return modules["encoder"](e)
 
 
-def rlt_chunk(extra, z, a_ref):
+def rlt_chunk(modules, z, a_ref):
     """a = a_ref + delta(z, a_ref) -> (a, delta)."""
-    delta = extra["actor_head"](torch.cat([z, a_ref.flatten(1)], dim=-1)).view_as(a_ref)
+    delta = modules["actor_head"](torch.cat([z, a_ref.flatten(1)], dim=-1)).view_as(a_ref)
     return a_ref + delta, delta
 
 
-def rlt_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def rlt_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """RLT (Xu et al. 2026, RL token): the frozen BC policy exposes a compact token z = enc(e(s)),
     trained with a decoder to reconstruct the reference chunk a_ref = ODE(s, x0)
     (loss ||dec(z) - a_ref||^2); a small actor head reads (z, a_ref) and outputs a = a_ref + delta,
@@ -405,13 +405,13 @@ def rlt_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
     and z of size 32 are ours; no reference-action dropout."""
     s = batch["s"]
     a_ref = frozen_chunk(actor, s, torch.randn_like(batch["a"]), ode_steps)
-    z = rlt_token(actor, extra, s)
-    rec = sq_norm(extra["decoder"](z).view_as(a_ref) - a_ref).mean()
-    gn_tok = step(extra["opt_token"], bcfg.rlt_rec_weight * rec, grad_clip)
-    a, delta = rlt_chunk(extra, z.detach(), a_ref)
-    q = head.q_min(s, a)
+    z = rlt_token(actor, modules, s)
+    rec = sq_norm(modules["decoder"](z).view_as(a_ref) - a_ref).mean()
+    gn_tok = step(modules["opt_token"], bcfg.rlt_rec_weight * rec, grad_clip)
+    a, delta = rlt_chunk(modules, z.detach(), a_ref)
+    q = critic.q_min(s, a)
     loss = -q.mean() + bcfg.rlt_beta * sq_norm(delta).mean()
-    gn = step(extra["opt_head"], loss, grad_clip)
+    gn = step(modules["opt_head"], loss, grad_clip)
     return {"actor/loss": loss.item(), "actor/grad_norm": gn, "actor/rec": rec.item(),
             "actor/token_grad_norm": gn_tok, "actor/q_policy": q.mean().item(),
             "actor/delta_norm": sq_norm(delta).sqrt().mean().item()}
@@ -457,7 +457,7 @@ def qam_trajectory(actor, base, q_fn, s, x0, T, inv_temp, clip_adj=True, generat
     return xs, vbs, lams, x
 
 
-def qam_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip):
+def qam_update(actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip):
     """QAM (Li et al. 2026, Q-learning with adjoint matching): the critic gradient becomes step-wise
     supervision of v_theta.  Along a no-grad memoryless-SDE trajectory of the current flow
     (qam_trajectory) the lean adjoint lambda_i is propagated back from inv_temp grad_a Q at the end;
@@ -472,15 +472,15 @@ def qam_update(actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
     rather than summed (a 1/T rescaling); one gradient per step accumulated (memory O(B), same
     gradient as one batched pass); no best-of-n or FQL/edit heads."""
     s, T, h = batch["s"], ode_steps, 1.0 / ode_steps
-    base, metrics = extra["base"], {}
-    if "bc" in extra:  # QAM's slow BC flow; its EMA is the base
-        loss_bc, bc = weighted_fm_loss(extra["bc"], s, batch["a"], None, bcfg.mu_cons)
-        metrics["actor/bc"], metrics["actor/bc_grad_norm"] = bc.item(), step(extra["opt_bc"],
+    base, metrics = modules["base"], {}
+    if "bc" in modules:  # QAM's slow BC flow; its EMA is the base
+        loss_bc, bc = weighted_fm_loss(modules["bc"], s, batch["a"], None, bcfg.mu_cons)
+        metrics["actor/bc"], metrics["actor/bc_grad_norm"] = bc.item(), step(modules["opt_bc"],
                                                                              loss_bc, grad_clip)
-        ema_update(base, extra["bc"], bcfg.qam_base_ema)
+        ema_update(base, modules["bc"], bcfg.qam_base_ema)
 
     def q_fn(s_, a):
-        return head.q_min(s_, a, target=bcfg.qam_target_critic)
+        return critic.q_min(s_, a, target=bcfg.qam_target_critic)
     xs, vbs, lams, x1 = qam_trajectory(actor, base, q_fn, s, torch.randn_like(batch["a"]), T,
                                        bcfg.qam_inv_temp, bcfg.qam_clip_adj)
     params = opt_params(opt_actor)
@@ -534,33 +534,33 @@ def rlt_modules(actor, S, C, bcfg, opt, device):
 
 
 def qam_modules(actor, S, C, bcfg, opt, device):
-    extra = {"base": copy.deepcopy(actor).requires_grad_(False)}
+    modules = {"base": copy.deepcopy(actor).requires_grad_(False)}
     if bcfg.qam_train_base:
         bc = copy.deepcopy(actor).requires_grad_(True)
-        extra.update(bc=bc, opt_bc=opt(bc))
-    return extra
+        modules.update(bc=bc, opt_bc=opt(bc))
+    return modules
 
 
-# Each baseline's deployed chunk: f(actor, extra, s, x0, T, bcfg) -> (B, H, A), without a graph.
-def ode_chunk(actor, extra, s, x0, T, bcfg):
+# Each baseline's deployed chunk: f(actor, modules, s, x0, T, bcfg) -> (B, H, A), without a graph.
+def ode_chunk(actor, modules, s, x0, T, bcfg):
     return sample_actions(actor, s, T, x0=x0)                       # rabc, awr, qam: the flow's ODE
 
 
-def recap_chunk(actor, extra, s, x0, T, bcfg):
+def recap_chunk(actor, modules, s, x0, T, bcfg):
     return euler_integrate(lambda x, t, s_: recap_velocity(actor, x, t, s_, bcfg.recap_w), s, x0, T)
 
 
-def dsrl_chunk(actor, extra, s, x0, T, bcfg):
+def dsrl_chunk(actor, modules, s, x0, T, bcfg):
     return sample_actions(actor, s, T,
-                          x0=dsrl_noise(actor, extra, s, bcfg) + bcfg.dsrl_sample_std * x0)
+                          x0=dsrl_noise(actor, modules, s, bcfg) + bcfg.dsrl_sample_std * x0)
 
 
-def pld_deployed(actor, extra, s, x0, T, bcfg):
-    return pld_chunk(extra, s, sample_actions(actor, s, T, x0=x0), bcfg)[0]
+def pld_deployed(actor, modules, s, x0, T, bcfg):
+    return pld_chunk(modules, s, sample_actions(actor, s, T, x0=x0), bcfg)[0]
 
 
-def rlt_deployed(actor, extra, s, x0, T, bcfg):
-    return rlt_chunk(extra, rlt_token(actor, extra, s), sample_actions(actor, s, T, x0=x0))[0]
+def rlt_deployed(actor, modules, s, x0, T, bcfg):
+    return rlt_chunk(modules, rlt_token(actor, modules, s), sample_actions(actor, s, T, x0=x0))[0]
 
 
 # name: its family (Table main_airpods), its own modules, its actor step, its deployed chunk;
@@ -587,7 +587,7 @@ FROZEN_BASE = {m for m, b in BASELINES.items() if b.get("frozen_base")}
 
 
 # ============================================================================ interface
-def make_extra(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu"):
+def make_modules(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu"):
     """The method's own modules and optimisers (AdamW at lr), {} when it has none.  For recap,
     `actor` is the (S + 2)-input VelocityField of make_recap_actor; for FROZEN_BASE methods, the
     trained BC actor."""
@@ -607,7 +607,7 @@ def make_extra(method, actor, obs_dim, act_dim, horizon, bcfg, lr, device="cpu")
     return BASELINES[method]["modules"](actor, obs_dim, horizon * act_dim, bcfg, opt, device)
 
 
-def actor_update(method, actor, opt_actor, extra, head, batch, bcfg, k, ode_steps, grad_clip):
+def actor_update(method, actor, opt_actor, modules, critic, batch, bcfg, k, ode_steps, grad_clip):
     """One actor-side step of `method` on the mini-batch (the caller then runs the shared IQL critic
     update).  batch: s (B, S), a (B, H, A), r, s_next, done, phi, phi_next (B,).  Frozen-base
     methods leave actor and opt_actor untouched; no method steps or differentiates the critic head.
@@ -618,45 +618,45 @@ def actor_update(method, actor, opt_actor, extra, head, batch, bcfg, k, ode_step
                 entry.get("batch_keys", ()))
     if ode_steps <= 0:
         raise ValueError(f"ode_steps must be positive, got {ode_steps}")
-    return entry["update"](actor, opt_actor, extra, head, batch, bcfg, ode_steps, grad_clip)
+    return entry["update"](actor, opt_actor, modules, critic, batch, bcfg, ode_steps, grad_clip)
 
 
 @torch.no_grad()
-def sample_chunk(method, actor, extra, s, x0, ode_steps, bcfg):
+def sample_chunk(method, actor, modules, s, x0, ode_steps, bcfg):
     """Deployment: the method's policy as a pure function of s (B, S) and the noise x0 (B, H, A)
     -> (B, H, A).  rabc / awr / qam: the flow's ODE; recap: CFG toward "good" with weight recap_w;
     dsrl: the frozen ODE from pi_w(s) (+ dsrl_sample_std x0); pld / rlt: the frozen ODE from x0,
     then their refinement."""
     check_method(method)
     check_chunk_shapes(s, x0)
-    return BASELINES[method]["chunk"](actor, extra, s, x0, ode_steps, bcfg)
+    return BASELINES[method]["chunk"](actor, modules, s, x0, ode_steps, bcfg)
 
 
-def extra_state_dict(extra):
-    """Checkpointable form of make_extra's dict: modules and optimisers by state_dict, other entries
-    copied."""
+def modules_state_dict(modules):
+    """Checkpointable form of make_modules's dict: modules and optimisers by state_dict, other
+    entries copied."""
     return {k: v.state_dict() if hasattr(v, "state_dict") else copy.deepcopy(v)
-            for k, v in extra.items()}
+            for k, v in modules.items()}
 
 
-def load_extra_state(extra, state):
-    """Inverse of extra_state_dict, in place."""
-    if set(extra) != set(state):
-        raise ValueError(f"extra state has keys {sorted(state)}, expected {sorted(extra)}")
-    for k, v in list(extra.items()):
+def load_modules_state(modules, state):
+    """Inverse of modules_state_dict, in place."""
+    if set(modules) != set(state):
+        raise ValueError(f"the modules' state has keys {sorted(state)}, expected {sorted(modules)}")
+    for k, v in list(modules.items()):
         if hasattr(v, "load_state_dict"):
             v.load_state_dict(state[k])
         elif isinstance(v, dict):
             v.clear()
             v.update(copy.deepcopy(state[k]))
         else:
-            extra[k] = copy.deepcopy(state[k])
+            modules[k] = copy.deepcopy(state[k])
 
 
-def chunk_sampler(method, pol, extra, cfg, bcfg):
+def chunk_sampler(method, pol, modules, cfg, bcfg):
     """A baseline's deployed policy as a pure function (s, x0) -> chunk (the ODE solve and its own
     modules); None for the flow methods, whose policy is the ODE solve of pol alone
     (rollouts.make_policy)."""
     if method not in METHODS:
         return None
-    return lambda s, x0: sample_chunk(method, pol, extra, s, x0, cfg.ode_steps, bcfg)
+    return lambda s, x0: sample_chunk(method, pol, modules, s, x0, cfg.ode_steps, bcfg)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from baselines import METHODS as BASELINES
-from baselines import extra_state_dict, load_extra_state
+from baselines import load_modules_state, modules_state_dict
 from config import RESUME_MAY_CHANGE, Config, iql_cfg
 from data import Normalizer
 from dit import DiTConfig, VelocityField
@@ -53,39 +53,39 @@ def rng_state():
                       "pos": int(pos), "has_gauss": int(has_gauss), "gauss": float(gauss)}}
 
 
-def set_rng_state(st):
-    n = st["numpy"]
-    torch.set_rng_state(st["torch"])
-    random.setstate(st["python"])
+def set_rng_state(ckpt):
+    n = ckpt["numpy"]
+    torch.set_rng_state(ckpt["torch"])
+    random.setstate(ckpt["python"])
     np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
                          n["gauss"]))
 
 
 def save_ckpt(path, agent, phase, k, extra):
     state = {"phase": phase, "step": k, "actor": agent.actor.state_dict(),
-             "head": agent.head.state_dict(), "opt_actor": agent.opt_actor.state_dict(),
+             "head": agent.critic.state_dict(), "opt_actor": agent.opt_actor.state_dict(),
              "opt_critic": agent.opt_critic.state_dict(), "rng": rng_state(),
              "ema": None if agent.ema is None else agent.ema.state_dict(),
-             "agent_extra": extra_state_dict(agent.extra), **extra}
+             "agent_extra": modules_state_dict(agent.modules), **extra}
     torch.save(state, path + ".tmp")
     os.replace(path + ".tmp", path)       # atomic: a kill mid-save keeps the previous checkpoint
 
 
 def load_ckpt(path, agent):
     try:
-        st = safe_load(path, "checkpoint", map_location=agent.actor.pos_embed.device)
-        agent.actor.load_state_dict(st["actor"])
-        agent.head.load_state_dict(st["head"])
-        agent.opt_actor.load_state_dict(st["opt_actor"])
-        agent.opt_critic.load_state_dict(st["opt_critic"])
+        ckpt = safe_load(path, "checkpoint", map_location=agent.actor.pos_embed.device)
+        agent.actor.load_state_dict(ckpt["actor"])
+        agent.critic.load_state_dict(ckpt["head"])
+        agent.opt_actor.load_state_dict(ckpt["opt_actor"])
+        agent.opt_critic.load_state_dict(ckpt["opt_critic"])
         if agent.ema is not None:
-            agent.ema.load_state_dict(st["ema"])
-        load_extra_state(agent.extra, st["agent_extra"])
-        set_rng_state(st["rng"])
+            agent.ema.load_state_dict(ckpt["ema"])
+        load_modules_state(agent.modules, ckpt["agent_extra"])
+        set_rng_state(ckpt["rng"])
     except (ValueError, KeyError, RuntimeError) as e:
         raise ValueError(f"{str(e).splitlines()[0] if str(e) else type(e).__name__}; delete {path} "
                          f"to restart that phase") from None
-    return st
+    return ckpt
 
 
 def refuse_to_overwrite(run, resume):
@@ -142,8 +142,8 @@ def save_policy(path, agent, norm, cfg, eval_results):
     """policy_<phase>.pt: what `evaluate.py policy` and `evaluate.py disturbances` need (see
     load_policy).  The actor saved is the deployed one, agent.policy (the EMA of the weights where
     there is one)."""
-    torch.save({"actor": agent.policy.state_dict(), "head": agent.head.state_dict(),
-                "method": agent.method, "extra": extra_state_dict(agent.extra),
+    torch.save({"actor": agent.policy.state_dict(), "head": agent.critic.state_dict(),
+                "method": agent.method, "extra": modules_state_dict(agent.modules),
                 "normalizer": {k: torch.from_numpy(np.asarray(v))
                                for k, v in dataclasses.asdict(norm).items()},
                 "config": dataclasses.asdict(cfg),
@@ -164,22 +164,22 @@ def saved_evaluation(path):
 def load_policy(path):
     """A saved policy_<phase>.pt -> (its run's config, as a namespace, on the CPU; Normalizer; actor
     in eval mode)."""
-    st = safe_load(path, "saved policy")
+    ckpt = safe_load(path, "saved policy")
     try:
         # a field newer than the saved run counts as its default (the rule of open_run_dir)
-        saved = SimpleNamespace(**{**dataclasses.asdict(Config()), **st["config"]})
-        norm = Normalizer(**{k: v.numpy() for k, v in st["normalizer"].items()})
+        saved = SimpleNamespace(**{**dataclasses.asdict(Config()), **ckpt["config"]})
+        norm = Normalizer(**{k: v.numpy() for k, v in ckpt["normalizer"].items()})
     except Exception as e:
         raise ValueError(f"{path} is not a saved policy ({type(e).__name__}: {e})") from None
     cfg = SimpleNamespace(**{**vars(saved), "device": "cpu"})
-    if st.get("method", "bc") in BASELINES:
-        raise ValueError(f"{path} is a {st['method']} policy: `evaluate.py policy` and "
+    if ckpt.get("method", "bc") in BASELINES:
+        raise ValueError(f"{path} is a {ckpt['method']} policy: `evaluate.py policy` and "
                          f"`evaluate.py disturbances` evaluate the flow methods' policies (bc, "
                          f"flowdpg, bptt, adjoint); a baseline is evaluated by its run")
     actor = VelocityField(DiTConfig(horizon=cfg.horizon, action_dim=len(norm.act_low),
                                     state_dim=len(norm.obs_mean), dim=cfg.dit_dim,
                                     depth=cfg.dit_depth, heads=cfg.dit_heads))
-    actor.load_state_dict(st["actor"])
+    actor.load_state_dict(ckpt["actor"])
     return cfg, norm, actor.eval()
 
 
@@ -193,12 +193,12 @@ def load_run(run, phase):
     cfg, norm, actor = load_policy(path)
     if cfg.env != "airpods":
         raise ValueError(f"{run} is a {cfg.env} run; this check is for airpods runs")
-    st = safe_load(path, "saved policy")
-    head = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low), iql_cfg(cfg))
-    head.load_state_dict(st["head"])
+    ckpt = safe_load(path, "saved policy")
+    critic = ValueHead(len(norm.obs_mean), cfg.horizon * len(norm.act_low), iql_cfg(cfg))
+    critic.load_state_dict(ckpt["head"])
     raw = None
     ck = os.path.join(run, f"ckpt_{phase}.pt")
     if os.path.exists(ck):
         raw = VelocityField(actor.cfg)
         raw.load_state_dict(safe_load(ck, "checkpoint")["actor"])
-    return cfg, norm, actor.eval(), raw, head.eval()
+    return cfg, norm, actor.eval(), raw, critic.eval()

@@ -63,7 +63,7 @@ def sq_norm(x):
     return x.pow(2).flatten(1).sum(-1)
 
 
-def bcast(t):
+def per_chunk(t):
     return t.view(-1, 1, 1)
 
 
@@ -74,13 +74,13 @@ def lambda_schedule(step, lambda_max, n_warmup):
 
 def interpolate(x0, x1, t):
     """x_t = (1 - t) x0 + t x1 and u_t = x1 - x0 (flow matching, noise at t = 0)."""
-    return (1 - bcast(t)) * x0 + bcast(t) * x1, x1 - x0
+    return (1 - per_chunk(t)) * x0 + per_chunk(t) * x1, x1 - x0
 
 
 @torch.no_grad()
 def project_clean_action(x_t, t, v_t):
     """Eq. (project): a_hat = x_t + (1 - t) v_theta(x_t, t, s), detached (no graph)."""
-    return (x_t + (1 - bcast(t)) * v_t).detach()
+    return (x_t + (1 - per_chunk(t)) * v_t).detach()
 
 
 def q_gradient(q_fn, s, a_hat):
@@ -99,7 +99,7 @@ def adaptive_shift(g, u_t, alpha, eps, adaptive=True):
     if not adaptive:
         return alpha * g
     scale = alpha * sq_norm(u_t).sqrt() / (sq_norm(g).sqrt() + eps)
-    return bcast(scale) * g
+    return per_chunk(scale) * g
 
 
 def flow_terms(v, s, x1, x0=None, t=None, generator=None):
@@ -134,7 +134,7 @@ def flowdpg_loss(v, q_fn, s, x1, lam, cfg: FlowDPGConfig, x0=None, t=None, gener
     rows = (lambda x: x.mean()) if bc_mask is None else \
         (lambda x: (x * bc_mask).sum() / bc_mask.sum().clamp_min(1))        # the rows L_BC imitates
     bc = rows(sq_norm(v_t - u_t))                                           # L_BC
-    cons = rows(sq_norm(x_t + (1 - bcast(t)) * v_t - x1))                   # Eq. (cons), with graph
+    cons = rows(sq_norm(x_t + (1 - per_chunk(t)) * v_t - x1))               # Eq. (cons), with graph
     loss = (1 - lam) * bc + (cfg.mu_cons * cons if cfg.use_cons else 0.0)
     m = {"actor/bc": bc.item(), "actor/cons": cons.item(), "actor/lambda": float(lam),
          "actor/proj_err": sq_norm(a_hat - x1).sqrt().mean().item()}

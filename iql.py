@@ -100,31 +100,31 @@ def expectile_loss(diff, tau):
     return (weight * diff.pow(2)).mean()
 
 
-def value_loss(head: ValueHead, s, a, tau):
+def value_loss(critic: ValueHead, s, a, tau):
     """Eq. (vloss): expectile regression of V_psi(s) on min_i Q_target_i(s, a) at dataset
     actions."""
     with torch.no_grad():
-        q = head.q_min(s, a, target=True)
-    return expectile_loss(q - head.value(s), tau)
+        q = critic.q_min(s, a, target=True)
+    return expectile_loss(q - critic.value(s), tau)
 
 
-def bootstrap_target(head: ValueHead, r, s_next, done, gamma, horizon):
+def bootstrap_target(critic: ValueHead, r, s_next, done, gamma, horizon):
     """Eq. (qloss): y_Q = r + gamma^H (1 - done) V_psi(s_{t+H}), no gradient."""
     with torch.no_grad():
-        return r + (gamma ** horizon) * (1.0 - done) * head.value(s_next)
+        return r + (gamma ** horizon) * (1.0 - done) * critic.value(s_next)
 
 
-def critic_loss(head: ValueHead, s, a, r, s_next, done, gamma, horizon, action_noise=0.0):
+def critic_loss(critic: ValueHead, s, a, r, s_next, done, gamma, horizon, action_noise=0.0):
     """Eq. (qloss) summed over both critics; action_noise > 0 regresses Q at
     a + N(0, action_noise^2)."""
     if r.shape != (s.shape[0],) or done.shape != r.shape or s_next.shape != s.shape:
         raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; "
                          f"got r {tuple(r.shape)}, done {tuple(done.shape)}, "
                          f"s_next {tuple(s_next.shape)}")
-    y = bootstrap_target(head, r, s_next, done, gamma, horizon)
+    y = bootstrap_target(critic, r, s_next, done, gamma, horizon)
     if action_noise > 0:
         a = a + action_noise * torch.randn_like(a)
-    q1, q2 = head.q_both(s, a)
+    q1, q2 = critic.q_both(s, a)
     return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
 
 
@@ -134,14 +134,14 @@ class CriticObjective(nn.Module):
     DistributedDataParallel wraps under torchrun (distributed.py); in one process it is the same two
     function calls."""
 
-    def __init__(self, head: ValueHead, tau, gamma, horizon, action_noise=0.0):
+    def __init__(self, critic: ValueHead, tau, gamma, horizon, action_noise=0.0):
         super().__init__()
-        self.head, self.tau, self.gamma, self.horizon, self.action_noise = (
-            head, tau, gamma, horizon, action_noise)
+        self.critic, self.tau, self.gamma, self.horizon, self.action_noise = (
+            critic, tau, gamma, horizon, action_noise)
 
     def forward(self, s, a, r, s_next, done):
-        return (value_loss(self.head, s, a, self.tau),
-                critic_loss(self.head, s, a, r, s_next, done, self.gamma, self.horizon,
+        return (value_loss(self.critic, s, a, self.tau),
+                critic_loss(self.critic, s, a, r, s_next, done, self.gamma, self.horizon,
                             self.action_noise))
 
 
@@ -152,6 +152,6 @@ def ema_update(target: nn.Module, source: nn.Module, rho):
         pt.mul_(1.0 - rho).add_(ps, alpha=rho)
 
 
-def update_targets(head: ValueHead, rho):
-    ema_update(head.q1_target, head.q1, rho)
-    ema_update(head.q2_target, head.q2, rho)
+def update_targets(critic: ValueHead, rho):
+    ema_update(critic.q1_target, critic.q1, rho)
+    ema_update(critic.q2_target, critic.q2, rho)

@@ -24,32 +24,32 @@ def progress_bar(total, desc, initial=0, unit="step"):
                 dynamic_ncols=True, disable=not sys.stdout.isatty())
 
 
-def progress_text(ph, metrics):
+def progress_text(phase, metrics):
     """The logged step's losses in one line: the actor's, lambda, ||a_hat - x1||, the critic's, the
     cosine."""
-    cs = f" cos(FlowDPG,BPTT) {np.mean(ph.cos_history[-5:]):+.2f}" if ph.cos_history else ""
+    cs = f" cos(FlowDPG,BPTT) {np.mean(phase.cos_history[-5:]):+.2f}" if phase.cos_history else ""
     qs = f" q_loss {metrics['critic/q_loss']:.3f}" if "critic/q_loss" in metrics else ""
     acs = (f"actor {metrics['actor/loss']:.3f}" if "actor/loss" in metrics else "critic warm-up") \
         + "".join(f" {n} {metrics[key]:.{p}f}" for n, key, p in (("lam", "actor/lambda", 2),
                                                                   ("proj", "actor/proj_err", 3))
                   if key in metrics)
-    return acs + qs + cs + (f" D_on {ph.n_kept} episodes" if ph.online else "")
+    return acs + qs + cs + (f" D_on {phase.n_kept} episodes" if phase.online else "")
 
 
-def report_progress(ph, bar, k, metrics, t0):
+def report_progress(phase, bar, k, metrics, t0):
     """On a terminal: the bar's step and the losses beside it.  Elsewhere (a log file): one plain
     line about every twentieth of the phase, with the elapsed time and the time left."""
     bar.update(k - bar.n)
     if not bar.disable:
-        bar.set_postfix_str(progress_text(ph, metrics), refresh=False)
+        bar.set_postfix_str(progress_text(phase, metrics), refresh=False)
         return
-    every = max(1, ph.n_steps // 20) if ph.n_steps else 500  # an episode budget: length not known
-    if k // every != (k - 1) // every or k == ph.n_steps:
-        done, spent = k - ph.k0, time.time() - t0
-        left = (f"{spent / max(done, 1) * (ph.n_steps - k):.0f} s left" if ph.n_steps
+    every = max(1, phase.n_steps // 20) if phase.n_steps else 500   # a budget: length not known
+    if k // every != (k - 1) // every or k == phase.n_steps:
+        done, spent = k - phase.k0, time.time() - t0
+        left = (f"{spent / max(done, 1) * (phase.n_steps - k):.0f} s left" if phase.n_steps
                 else "D_on filling")
-        print(f"[{ph.name}] step {k}/{ph.n_steps or '?'}, {spent:.0f} s, {left}: "
-              f"{progress_text(ph, metrics)}", flush=True)
+        print(f"[{phase.name}] step {k}/{phase.n_steps or '?'}, {spent:.0f} s, {left}: "
+              f"{progress_text(phase, metrics)}", flush=True)
 
 
 def pyplot():
@@ -244,10 +244,10 @@ def write_run_plots(run, cfg, spec, rollouts, policies, agents, sarm, norm):
     plot_stage_coverage(rollouts, spec["stage_names"], os.path.join(run, "stage_coverage.png"))
     last, critic_of = list(rollouts)[-1], next((m for m in agents if m != "BC"), None)
     if critic_of:
-        plot_rollout_values(rollouts[last][0], sarm, agents[critic_of].head, norm, cfg.horizon,
+        plot_rollout_values(rollouts[last][0], sarm, agents[critic_of].critic, norm, cfg.horizon,
                             last, os.path.join(run, "rollout_values.png"))
     if cfg.env == "toy":                                            # BC trains no critic
-        plot_toy_rollouts(rollouts, policies, agents[critic_of or "BC"].head, norm,
+        plot_toy_rollouts(rollouts, policies, agents[critic_of or "BC"].critic, norm,
                           os.path.join(run, "toy_rollouts.png"),
                           f"V_psi(s), key held ({critic_of} critic)" if critic_of
                           else "V_psi untrained (BC only)")

@@ -26,7 +26,6 @@ import numpy as np
 import torch
 
 import baselines
-import config
 import distributed
 from checkpoints import (
     Logger,
@@ -63,14 +62,11 @@ from data import (
 from distributed import WORLD
 from dit import DiTConfig, VelocityField
 from flowdpg import (
-    add_grads,
-    dpg_adjoint_grad,
-    dpg_bptt_loss,
-    flowdpg_loss,
     lambda_schedule,
     update_direction_cosine,
 )
 from iql import CriticObjective, ValueHead, update_targets
+from methods import METHODS, flow_actor
 from online import (
     budget_steps,
     collect_rollouts,
@@ -96,13 +92,13 @@ from sarm import SARMConfig, train_sarm
 @dataclass
 class Agent:
     actor: VelocityField
-    head: ValueHead
+    critic: ValueHead
     opt_actor: torch.optim.Optimizer
     opt_critic: torch.optim.Optimizer
     method: str
     ema: VelocityField = None     # EMA of the actor's weights (cfg.ema_decay > 0), else None
-    # a baseline's own modules and optimisers (baselines.make_extra), else {}
-    extra: dict = None
+    # a baseline's own modules and optimisers (baselines.make_modules), else {}
+    modules: dict = None
     bcfg: baselines.BaselineConfig = None
     critic_obj: CriticObjective = None    # Eqs. (vloss) + (qloss) of head as one module
     actor_fwd: torch.nn.Module = None     # inside a phase under torchrun: DDP(actor) and
@@ -116,7 +112,7 @@ class Agent:
 
 
 def make_agent(cfg, obs_dim, act_dim, method, base=None):
-    """Actor v_theta, value head and optimisers; a baseline's own modules in extra.  Baselines that
+    """Actor v_theta, value head and optimisers; a baseline's own modules.  Baselines that
     adapt a frozen BC policy (baselines.FROZEN_BASE) start from a copy of base,
     the trained BC actor."""
     dcfg = DiTConfig(horizon=cfg.horizon, action_dim=act_dim, state_dim=obs_dim, dim=cfg.dit_dim,
@@ -129,18 +125,18 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
                                                   state_dim=obs_dim + entry.get("state_plus", 0)))
         actor = actor.to(cfg.device)
     # train mode: update()
-    head = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device).eval()
+    critic = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device).eval()
     opt_actor = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor,
                                   weight_decay=cfg.weight_decay, fused=True)
-    critic_params = [*head.v.parameters(), *head.q1.parameters(), *head.q2.parameters()]
+    critic_params = [*critic.v.parameters(), *critic.q1.parameters(), *critic.q2.parameters()]
     opt_critic = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay,
                                    fused=True)
     ema = copy.deepcopy(actor).requires_grad_(False) if cfg.ema_decay > 0 else None
     bcfg = baseline_cfg(cfg)
-    extra = baselines.make_extra(method, actor, obs_dim, act_dim, cfg.horizon, bcfg, cfg.lr_actor,
-                                 cfg.device) if entry else {}
-    return Agent(actor, head, opt_actor, opt_critic, method, ema, extra, bcfg,
-                 CriticObjective(head, cfg.tau, cfg.gamma, cfg.horizon, cfg.critic_action_noise))
+    modules = baselines.make_modules(method, actor, obs_dim, act_dim, cfg.horizon, bcfg,
+                                     cfg.lr_actor, cfg.device) if entry else {}
+    return Agent(actor, critic, opt_actor, opt_critic, method, ema, modules, bcfg,
+                 CriticObjective(critic, cfg.tau, cfg.gamma, cfg.horizon, cfg.critic_action_noise))
 
 
 def lr_factor(cfg, k, n_steps, online):
@@ -148,73 +144,6 @@ def lr_factor(cfg, k, n_steps, online):
     to 0; times online_lr_scale in the online phase."""
     f = 1.0 if cfg.lr_schedule == "constant" else 0.5 * (1 + math.cos(math.pi * (k - 1) / n_steps))
     return f * (cfg.online_lr_scale if online else 1.0)
-
-
-# ============================================================================ the methods
-# Each method's actor step: its loss, backward pass and optimiser step, -> metrics.  v is the actor
-# as the loss calls it (DDP(actor) under torchrun, so that backward averages over the ranks).
-def clip_and_step(agent, cfg, metrics):
-    metrics["actor/grad_norm"] = torch.nn.utils.clip_grad_norm_(agent.actor.parameters(),
-                                                                cfg.grad_clip).item()
-    agent.opt_actor.step()
-    return metrics
-
-
-def flow_actor(agent, v, batch, cfg, k, lam, diagnostics):
-    """bc (lam = 0) and flowdpg:
-    Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)."""
-    loss, metrics = flowdpg_loss(v, agent.head.q_min, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
-                                 diagnostics=diagnostics, bc_mask=batch.get("bc_mask"))
-    loss.backward()
-    return clip_and_step(agent, cfg, metrics)
-
-
-def bptt_actor(agent, v, batch, cfg, k, lam, diagnostics):
-    """Vanilla DPG through the T Euler steps by autograd (App. A), TD3+BC-scaled, plus (1 - lam)
-    L_BC and mu_cons L_cons."""
-    loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
-                                 bc_mask=batch.get("bc_mask"))
-    dpg, _, q = dpg_bptt_loss(v, agent.head.q_min, batch["s"], torch.randn_like(batch["a"]),
-                              cfg.ode_steps)
-    scale = lam / (q.abs().mean().item() + 1e-6)
-    (loss + scale * dpg).backward()
-    metrics["actor/q_policy"] = q.mean().item()
-    return clip_and_step(agent, cfg, metrics)
-
-
-def adjoint_actor(agent, v, batch, cfg, k, lam, diagnostics):
-    """The same gradient as bptt_actor by the adjoint recursion,
-    one Euler step's graph at a time (App. A)."""
-    loss, metrics = flowdpg_loss(v, None, batch["s"], batch["a"], lam, flowdpg_cfg(cfg),
-                                 bc_mask=batch.get("bc_mask"))
-    loss.backward()
-    x0 = torch.randn_like(batch["a"])
-    grads, _, q = dpg_adjoint_grad(agent.actor, agent.head.q_min, batch["s"], x0, cfg.ode_steps)
-    grads = [g * (lam / (q.abs().mean().item() + 1e-6)) for g in grads]  # this rank's TD3+BC scale
-    # autograd.grad bypasses DDP
-    add_grads(list(agent.actor.parameters()), distributed.average_grads(grads))
-    metrics["actor/q_policy"] = q.mean().item()
-    return clip_and_step(agent, cfg, metrics)
-
-
-def baseline_actor(agent, v, batch, cfg, k, lam, diagnostics):
-    """A baseline of Table main_airpods: its own step and optimisers (baselines.BASELINES)."""
-    return baselines.actor_update(agent.method, agent.actor, agent.opt_actor, agent.extra,
-                                  agent.head, batch, agent.bcfg, k, cfg.ode_steps, cfg.grad_clip)
-
-
-# name: its actor step; critic: it learns the twin critics and V (BC does not, and its lam is 0);
-# online: it has an online phase (BC is the offline reference); dpg: it follows grad_a Q, so the toy
-# logs the cosine of its update with BPTT-DPG's
-METHODS = {
-    "bc": dict(actor=flow_actor, critic=False, online=False, dpg=False),
-    "flowdpg": dict(actor=flow_actor, critic=True, online=True, dpg=True),
-    "bptt": dict(actor=bptt_actor, critic=True, online=True, dpg=True),
-    "adjoint": dict(actor=adjoint_actor, critic=True, online=True, dpg=True),
-    **{m: dict(actor=baseline_actor, critic=True, online=True, dpg=False)
-       for m in baselines.BASELINES},
-}
-assert tuple(METHODS) == config.METHODS, "config.METHODS names the methods of this table"
 
 
 def actor_step(agent: Agent, batch, cfg, k, diagnostics=True):
@@ -244,21 +173,21 @@ def update(agent: Agent, batch, cfg, k, diagnostics=True, actor=True):
     metrics = actor_step(agent, batch, cfg, k, diagnostics) if actor else {}
     # ---- critics: Eqs. (vloss), (qloss); BC has no critic
     if METHODS[agent.method]["critic"]:
-        agent.head.train()  # --critic-dropout acts in these two losses only (iql.py)
+        agent.critic.train()  # --critic-dropout acts in these two losses only (iql.py)
         lv, lq = (agent.critic_fwd or agent.critic_obj)(batch["s"], batch["a"], batch["r"],
                                                         batch["s_next"], batch["done"])
-        agent.head.eval()
+        agent.critic.eval()
         agent.opt_critic.zero_grad(set_to_none=True)
         (lv + lq).backward()
         torch.nn.utils.clip_grad_norm_(agent.opt_critic.param_groups[0]["params"], cfg.grad_clip)
         agent.opt_critic.step()
-        update_targets(agent.head, cfg.rho)
+        update_targets(agent.critic, cfg.rho)
         metrics.update({"critic/v_loss": lv.item(), "critic/q_loss": lq.item()})
         if diagnostics:
             with torch.no_grad():
                 metrics.update({
-                    "critic/v_mean": agent.head.value(batch["s"]).mean().item(),
-                    "critic/q_min_mean": agent.head.q_min(batch["s"], batch["a"]).mean().item()})
+                    "critic/v_mean": agent.critic.value(batch["s"]).mean().item(),
+                    "critic/q_min_mean": agent.critic.q_min(batch["s"], batch["a"]).mean().item()})
     for key, val in metrics.items():
         if not np.isfinite(val):
             raise FloatingPointError(f"{key} became {val}")
@@ -282,16 +211,16 @@ def mixed_batch(off_buf, on_buf, n, ratio, gen, bc_rows="all"):
     return batch
 
 
-def toy_diagnostic(ph, agent, batch, cfg, k):
+def toy_diagnostic(phase, agent, batch, cfg, k):
     """cos(FlowDPG update direction, BPTT-DPG gradient) on up to 64 rows, from its own x0 and t
     draws, so that training's random streams are not touched."""
     n, dg = (min(64, len(batch["s"])),
              torch.Generator().manual_seed(seed_stream(cfg.seed, "diagnostic", k)))
     x0 = torch.randn(batch["a"][:n].shape, generator=dg).to(batch["a"].device)
     t = torch.rand(n, generator=dg).to(batch["a"].device)
-    c = update_direction_cosine(agent.actor, lambda s, a: agent.head.q_min(s, a), batch["s"][:n],
+    c = update_direction_cosine(agent.actor, lambda s, a: agent.critic.q_min(s, a), batch["s"][:n],
                                 batch["a"][:n], cfg.ode_steps, flowdpg_cfg(cfg), x0, t)
-    ph.cos_history.append(c)
+    phase.cos_history.append(c)
     return c
 
 
@@ -301,80 +230,81 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     deployed, a copy of the policy, into D_on; batches from D_off and D_on; deployed synced every
     N_sync).  Returns (agent, done before): done before is True when --resume found the phase
     finished in its checkpoint (nothing trained)."""
-    ph = start_phase(agent, name, cfg, n_steps, run, logger, deployed)
-    if ph.done:
+    phase = start_phase(agent, name, cfg, n_steps, run, logger, deployed)
+    if phase.done:
         return agent, True
-    online = ph.online
+    online = phase.online
     if online:
-        start_workers(ph, agent, cfg, norm)
+        start_workers(phase, agent, cfg, norm)
     # Algorithm 1's "backbone frozen" online (--freeze-state-embed-online)
     for prm in agent.actor.s_embed.parameters():
         prm.requires_grad_(not (online and cfg.freeze_state_embed_online))
     agent.actor_fwd, agent.critic_fwd = (distributed.wrap(agent.actor),
                                          distributed.wrap(agent.critic_obj))
-    nb = cfg.batch_size // WORLD.size                           # this rank's part of the batch
+    rank_batch = cfg.batch_size // WORLD.size                       # this rank's part of the batch
     diagnose = cfg.env == "toy" and METHODS[agent.method]["dpg"] and WORLD.rank == 0
     curve = online and cfg.eval_every > 0 and WORLD.rank == 0   # the learning curve (--eval-every)
     due_after = lambda n: (n // cfg.eval_every + 1) * cfg.eval_every  # the next point's D_on size
-    next_curve = due_after(ph.n_kept) if curve else 0
-    if curve and ph.k0 == 0:
-        curve_point(ph, agent, cfg, spec, norm, logger, 0)  # the offline policy, 0 online episodes
+    next_curve = due_after(phase.n_kept) if curve else 0
+    if curve and phase.k0 == 0:
+        curve_point(phase, agent, cfg, spec, norm, logger, 0)   # the offline policy: 0 episodes
     budget = online and cfg.online_episodes > 0             # the episode budget (--online-episodes)
     if budget:
-        ph.n_steps = 0                                      # known once D_on is full
-    steps = (budget_steps(ph, agent, cfg, spec, norm, sarm) if budget
-             else range(ph.k0 + 1, n_steps + 1))
-    t0, bar = time.time(), progress_bar(None if budget else n_steps, f"[{name}]", ph.k0)
+        phase.n_steps = 0                                      # known once D_on is full
+    steps = (budget_steps(phase, agent, cfg, spec, norm, sarm) if budget
+             else range(phase.k0 + 1, n_steps + 1))
+    t0, bar = time.time(), progress_bar(None if budget else n_steps, f"[{name}]", phase.k0)
     try:
         for k in steps:
             if online and not budget:
                 # D_on <- rollouts of pi_deployed
-                collect_rollouts(ph, agent, k, cfg, spec, norm, sarm)
-            if curve and ph.n_kept >= next_curve:
+                collect_rollouts(phase, agent, k, cfg, spec, norm, sarm)
+            if curve and phase.n_kept >= next_curve:
                 # logged at step k, after k - 1 updates
-                curve_point(ph, agent, cfg, spec, norm, logger, k)
-                next_curve = due_after(ph.n_kept)
-            batch = mixed_batch(off_buf, ph.on_buf, nb, cfg.online_ratio, ph.gen,
+                curve_point(phase, agent, cfg, spec, norm, logger, k)
+                next_curve = due_after(phase.n_kept)
+            batch = mixed_batch(off_buf, phase.on_buf, rank_batch, cfg.online_ratio, phase.gen,
                                 cfg.online_bc_rows)  # offline: D_on is None
             for opt, lr in ((agent.opt_actor, cfg.lr_actor), (agent.opt_critic, cfg.lr_critic)):
-                opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, ph.n_steps, online)
+                opt.param_groups[0]["lr"] = lr * lr_factor(cfg, k, phase.n_steps, online)
             agent.actor.train()
-            log_step = k % cfg.log_every == 0 or k == ph.n_steps
+            log_step = k % cfg.log_every == 0 or k == phase.n_steps
             try:                                    # online, lambda goes on at N_off + k
                 metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0),
                                  diagnostics=log_step,
                                  actor=not (online and k <= cfg.critic_warmup_on))
             except FloatingPointError as e:
-                raise FloatingPointError(f"{e} at {name} step {k}/{ph.n_steps or '?'}; stopping "
+                raise FloatingPointError(f"{e} at {name} step {k}/{phase.n_steps or '?'}; stopping "
                                          f"(last checkpoint kept)") from None
             if log_step:
                 # the global batch's losses (no-op in one process)
                 metrics = distributed.mean_metrics(metrics)
             metrics["actor/lr"] = agent.opt_actor.param_groups[0]["lr"]
             if online and k % cfg.n_sync == 0:
-                sync_deployed(ph, agent)
+                sync_deployed(phase, agent)
             if diagnose and k % cfg.diag_every == 0:
-                metrics["diag/cos_flowdpg_bptt"] = toy_diagnostic(ph, agent, batch, cfg, k)
+                metrics["diag/cos_flowdpg_bptt"] = toy_diagnostic(phase, agent, batch, cfg, k)
             if log_step:
-                if (online and ph.on_buf is not None
+                if (online and phase.on_buf is not None
                         and METHODS[agent.method]["actor"] is flow_actor):
-                    metrics["actor/bc_d_on"] = d_on_bc(ph, agent, cfg, k, nb)
+                    metrics["actor/bc_d_on"] = d_on_bc(phase, agent, cfg, k, rank_batch)
                 if online:                          # the data count and the update-to-data ratio
-                    metrics.update({"online/episodes": ph.n_kept, "online/chunks": ph.n_chunks,
-                                    "online/updates_per_chunk": k / max(ph.n_chunks, 1)})
+                    metrics.update({"online/episodes": phase.n_kept,
+                                    "online/chunks": phase.n_chunks,
+                                    "online/updates_per_chunk": k / max(phase.n_chunks, 1)})
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0,
-                                     **ph.d_on_metrics})
-                report_progress(ph, bar, k, metrics, t0)
-            if curve and k == ph.n_steps:
-                curve_point(ph, agent, cfg, spec, norm, logger, k)  # the phase's last policy
-            if k % cfg.ckpt_every == 0 or k == ph.n_steps:
-                save_phase(ph, agent, k)
+                                     **phase.d_on_metrics})
+                report_progress(phase, bar, k, metrics, t0)
+            if curve and k == phase.n_steps:
+                curve_point(phase, agent, cfg, spec, norm, logger, k)  # the phase's last policy
+            if k % cfg.ckpt_every == 0 or k == phase.n_steps:
+                save_phase(phase, agent, k)
         if WORLD.size > 1:
-            distributed.check_in_sync([agent.actor, agent.head], name)
+            distributed.check_in_sync([agent.actor, agent.critic], name)
             print(f"[{name}] actor and critic weights identical on all {WORLD.size} ranks")
     finally:
         bar.close()
-        for w in ph.workers:
+        for w in phase.workers:
             w.stop()
         agent.actor_fwd = agent.critic_fwd = None
     return agent, False
@@ -440,11 +370,11 @@ def run_one(cfg):
         [(m, online) for m in methods if m != "bc" for online in (False, True)[:1 + has_online]]
     results, episodes, policies, agents, actors = {}, {}, {}, {}, {}
     for method, online in plan:
-        phase = f"{method}_{'online' if online else 'offline'}"
+        phase_name = f"{method}_{'online' if online else 'offline'}"
         if online:
             agent = agents[method]          # continue from the offline agent
             deployed = copy.deepcopy(agent.policy).eval()
-            agent, done_before = train_phase(agent, phase, cfg, cfg.n_on, off_buf, run, logger,
+            agent, done_before = train_phase(agent, phase_name, cfg, cfg.n_on, off_buf, run, logger,
                                              spec, norm, sarm, deployed)
             row = f"{NAMES[method]} (+online)"
         else:
@@ -454,7 +384,8 @@ def run_one(cfg):
             if WORLD.size > 1:
                 # the same initial weights, each rank its own noise
                 torch.manual_seed(cfg.seed * 1000 + WORLD.rank)
-            agent, done_before = train_phase(agent, phase, cfg, cfg.n_off, off_buf, run, logger)
+            agent, done_before = train_phase(agent, phase_name, cfg, cfg.n_off, off_buf, run,
+                                             logger)
             agents[method] = copy.deepcopy(agent)
             row = f"{NAMES[method]} (offline)" if METHODS[method]["online"] else NAMES[method]
         if WORLD.rank:                      # rank 0 alone evaluates and reports
@@ -462,9 +393,9 @@ def run_one(cfg):
         # 5. evaluation (--resume --no-plots: a phase that had finished reports the evaluation saved
         # with its policy, the same numbers, instead of running the episodes again;
         # the plots need the episodes)
-        pol, pol_extra = copy.deepcopy(agent.policy).eval(), copy.deepcopy(agent.extra)
-        sampler = baselines.chunk_sampler(agent.method, pol, pol_extra, cfg, agent.bcfg)
-        saved = os.path.join(run, f"policy_{phase}.pt")
+        pol, pol_modules = copy.deepcopy(agent.policy).eval(), copy.deepcopy(agent.modules)
+        sampler = baselines.chunk_sampler(agent.method, pol, pol_modules, cfg, agent.bcfg)
+        saved = os.path.join(run, f"policy_{phase_name}.pt")
         if done_before and not cfg.plots and os.path.exists(saved):
             res, row_episodes, how = saved_evaluation(saved), None, f" (saved evaluation, {saved})"
         else:

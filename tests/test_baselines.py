@@ -74,12 +74,12 @@ def test_update_sample_and_where_gradients_go(method):
     # no weight decay: a change means a gradient
     opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
     bcfg = bl.BaselineConfig(hidden=32)
-    extra = bl.make_extra(method, actor, S, A, H, bcfg, lr=1e-3)
-    own = {k: v for k, v in extra.items() if isinstance(v, nn.Module)}
+    modules = bl.make_modules(method, actor, S, A, H, bcfg, lr=1e-3)
+    own = {k: v for k, v in modules.items() if isinstance(v, nn.Module)}
     actor0, head0, own0 = snapshot(actor), snapshot(head), {k: snapshot(v) for k, v in own.items()}
     b = make_batch()
     for k in range(2):
-        m = bl.actor_update(method, actor, opt, extra, head, b, bcfg, k, T, grad_clip=1.0)
+        m = bl.actor_update(method, actor, opt, modules, head, b, bcfg, k, T, grad_clip=1.0)
     assert {"actor/loss", "actor/grad_norm"} <= set(m) and all(k.startswith("actor/") for k in m)
     assert all(isinstance(v, float) and torch.isfinite(torch.tensor(v)) for v in m.values()), m
     assert m["actor/grad_norm"] > 0
@@ -94,8 +94,8 @@ def test_update_sample_and_where_gradients_go(method):
         assert ("actor/bc" in m) == (method != "qam" or bcfg.qam_train_base)
     if method == "qam":
         # BC flow, its EMA
-        assert not same(extra["bc"], own0["bc"]) and not same(extra["base"], own0["base"])
-    x = bl.sample_chunk(method, actor, extra, b["s"], torch.randn(B, H, A), T, bcfg)
+        assert not same(modules["bc"], own0["bc"]) and not same(modules["base"], own0["base"])
+    x = bl.sample_chunk(method, actor, modules, b["s"], torch.randn(B, H, A), T, bcfg)
     assert x.shape == (B, H, A) and torch.isfinite(x).all()
 
 
@@ -107,8 +107,8 @@ def test_frozen_base_methods_start_at_the_base_policy():
     s, x0 = torch.randn(B, S), torch.randn(B, H, A)
     base = euler_integrate(actor, s, x0, T).detach()
     for method in ("pld", "rlt"):
-        extra = bl.make_extra(method, actor, S, A, H, bcfg, lr=1e-3)
-        x = bl.sample_chunk(method, actor, extra, s, x0, T, bcfg)
+        modules = bl.make_modules(method, actor, S, A, H, bcfg, lr=1e-3)
+        x = bl.sample_chunk(method, actor, modules, s, x0, T, bcfg)
         torch.testing.assert_close(x, base.clamp(-1, 1) if method == "pld" else base)
 
 
@@ -201,8 +201,8 @@ def test_rabc_update_zero_weight_for_negative_progress():
     actor, b, bcfg = make_actor("rabc"), make_batch(), bl.BaselineConfig(hidden=32, rabc_kappa=0.01)
     b["phi_next"] = b["phi"] - 0.1
     b["phi_next"][:2] = b["phi"][:2] + 0.2                               # only two samples progress
-    extra = bl.make_extra("rabc", actor, S, A, H, bcfg, lr=1e-3)
-    m = bl.actor_update("rabc", actor, torch.optim.Adam(actor.parameters()), extra, None, b, bcfg,
+    modules = bl.make_modules("rabc", actor, S, A, H, bcfg, lr=1e-3)
+    m = bl.actor_update("rabc", actor, torch.optim.Adam(actor.parameters()), modules, None, b, bcfg,
                         0, T, 1.0)
     assert (m["actor/w_zero_frac"] == pytest.approx(6 / 8)
             and m["actor/w_mean"] == pytest.approx(2 / 8))
@@ -269,9 +269,9 @@ def test_qam_lean_adjoint_is_the_exact_gradient_when_fine_equals_base():
         torch.testing.assert_close(vbs[i], base(xs[i], torch.full((B,), i * h), s).detach())
 
 
-def q_of_policy(method, actor, extra, head, s, x0, bcfg):
+def q_of_policy(method, actor, modules, head, s, x0, bcfg):
     return head.q_min(
-        s, bl.sample_chunk(method, actor, extra, s, x0, T, bcfg).clamp(-1, 1)).mean().item()
+        s, bl.sample_chunk(method, actor, modules, s, x0, T, bcfg).clamp(-1, 1)).mean().item()
 
 
 def toy_run(method, steps, bcfg, lr=1e-3, lr_extra=1e-3, setup=None):
@@ -282,13 +282,13 @@ def toy_run(method, steps, bcfg, lr=1e-3, lr_extra=1e-3, setup=None):
     b = make_batch(1, n=16)
     x0 = torch.randn(16, H, A, generator=torch.Generator().manual_seed(2))
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    extra = bl.make_extra(method, actor, S, A, H, bcfg, lr=lr_extra)
+    modules = bl.make_modules(method, actor, S, A, H, bcfg, lr=lr_extra)
     if setup:
-        setup(extra)
-    q0 = q_of_policy(method, actor, extra, head, b["s"], x0, bcfg)
+        setup(modules)
+    q0 = q_of_policy(method, actor, modules, head, b["s"], x0, bcfg)
     for k in range(steps):
-        bl.actor_update(method, actor, opt, extra, head, b, bcfg, k, T, grad_clip=1.0)
-    return q0, q_of_policy(method, actor, extra, head, b["s"], x0, bcfg)
+        bl.actor_update(method, actor, opt, modules, head, b, bcfg, k, T, grad_clip=1.0)
+    return q0, q_of_policy(method, actor, modules, head, b["s"], x0, bcfg)
 
 
 def test_qam_moves_the_flow_up_the_toy_critic():
@@ -308,9 +308,9 @@ def test_rlt_head_climbs_the_toy_critic():
 
 
 def test_dsrl_noise_actor_climbs_the_toy_critic():
-    def start_far(extra):  # pi_w(s) = -0.9 * scale everywhere: far below the critic's optimum
-        nn.init.zeros_(extra["noise_actor"][-1].weight)
-        nn.init.constant_(extra["noise_actor"][-1].bias, -1.5)
+    def start_far(modules):  # pi_w(s) = -0.9 * scale everywhere: far below the critic's optimum
+        nn.init.zeros_(modules["noise_actor"][-1].weight)
+        nn.init.constant_(modules["noise_actor"][-1].bias, -1.5)
     q0, q1 = toy_run("dsrl", 100, bl.BaselineConfig(hidden=32), lr_extra=3e-3, setup=start_far)
     assert q1 > q0 + 2.0, (q0, q1)
 
@@ -319,9 +319,9 @@ def test_dsrl_noise_actor_climbs_the_toy_critic():
 def test_shape_and_config_errors():
     actor, bcfg = VelocityField(DCFG), bl.BaselineConfig()
     with pytest.raises(ValueError, match="make_recap_actor"):
-        bl.make_extra("recap", actor, S, A, H, bcfg, lr=1e-3)
+        bl.make_modules("recap", actor, S, A, H, bcfg, lr=1e-3)
     with pytest.raises(ValueError, match="unknown baseline"):
-        bl.make_extra("ppo", actor, S, A, H, bcfg, lr=1e-3)
+        bl.make_modules("ppo", actor, S, A, H, bcfg, lr=1e-3)
     b = make_batch()
     b["phi"] = b["phi"][:, None]
     with pytest.raises(ValueError, match="phi"):
@@ -339,14 +339,14 @@ def test_extra_state_round_trip():
     torch.manual_seed(0)
     actor, bcfg, b = VelocityField(DCFG), bl.BaselineConfig(hidden=32), make_batch()
     head = ValueHead(S, H * A, IQLConfig(hidden=32, layers=2))
-    extra = bl.make_extra("rlt", actor, S, A, H, bcfg, lr=1e-3)
-    bl.actor_update("rlt", actor, None, extra, head, b, bcfg, 0, T, 1.0)
-    state = bl.extra_state_dict(extra)
-    fresh = bl.make_extra("rlt", actor, S, A, H, bcfg, lr=1e-3)
-    bl.load_extra_state(fresh, state)
-    assert all(same(fresh[k], snapshot(extra[k])) for k in ("encoder", "decoder", "actor_head"))
+    modules = bl.make_modules("rlt", actor, S, A, H, bcfg, lr=1e-3)
+    bl.actor_update("rlt", actor, None, modules, head, b, bcfg, 0, T, 1.0)
+    state = bl.modules_state_dict(modules)
+    fresh = bl.make_modules("rlt", actor, S, A, H, bcfg, lr=1e-3)
+    bl.load_modules_state(fresh, state)
+    assert all(same(fresh[k], snapshot(modules[k])) for k in ("encoder", "decoder", "actor_head"))
     assert (fresh["opt_head"].state_dict()["state"].keys()
-            == extra["opt_head"].state_dict()["state"].keys())
-    stats = bl.make_extra("rabc", actor, S, A, H, bcfg, lr=1e-3)
-    bl.load_extra_state(stats, {"stats": {"n": 3, "mean": 0.1, "m2": 0.2}})
+            == modules["opt_head"].state_dict()["state"].keys())
+    stats = bl.make_modules("rabc", actor, S, A, H, bcfg, lr=1e-3)
+    bl.load_modules_state(stats, {"stats": {"n": 3, "mean": 0.1, "m2": 0.2}})
     assert stats["stats"] == {"n": 3, "mean": 0.1, "m2": 0.2}

@@ -191,11 +191,11 @@ def test_cosine_learning_rate_and_online_scale():
 def test_critic_warmup_step_leaves_the_actor_alone():
     cfg, ag, b = _toy_agent([])
     actor0, q0 = ([p.clone() for p in ag.actor.parameters()],
-                  [p.clone() for p in ag.head.q1.parameters()])
+                  [p.clone() for p in ag.critic.q1.parameters()])
     m = train.update(ag, b, cfg, 1, actor=False)
     assert "actor/loss" not in m and "critic/q_loss" in m
     assert all(torch.equal(p, p0) for p, p0 in zip(ag.actor.parameters(), actor0))
-    assert any(not torch.equal(p, p0) for p, p0 in zip(ag.head.q1.parameters(), q0))
+    assert any(not torch.equal(p, p0) for p, p0 in zip(ag.critic.q1.parameters(), q0))
 
 
 def test_x0_zero_deployment_is_deterministic():

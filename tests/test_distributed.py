@@ -56,7 +56,7 @@ def _phase(rank, world, port, out, method, n_off):
     train.train_phase(ag, f"{method}_offline", cfg, cfg.n_off, off_buf, run,
                       Logger(os.path.join(run, "metrics.jsonl") if rank == 0 else None))
     torch.save({**{"actor." + k: v for k, v in ag.actor.state_dict().items()},
-                **{"head." + k: v for k, v in ag.head.state_dict().items()}},
+                **{"head." + k: v for k, v in ag.critic.state_dict().items()}},
                os.path.join(run, f"rank{rank}.pt"))
     distributed.shutdown()
 
@@ -146,7 +146,7 @@ def _one_step(rank, world, port, out):
     torch.manual_seed(0)
     ag = train.make_agent(cfg, buf["s"].shape[1], buf["a"].shape[2], "flowdpg")
     init = {"actor": copy.deepcopy(ag.actor.state_dict()),
-            "head": copy.deepcopy(ag.head.state_dict())}
+            "head": copy.deepcopy(ag.critic.state_dict())}
     # as train_phase
     ag.actor_fwd, ag.critic_fwd = distributed.wrap(ag.actor), distributed.wrap(ag.critic_obj)
     ag.actor.train()
@@ -159,10 +159,10 @@ def _one_step(rank, world, port, out):
     train.flowdpg_loss = functools.partial(flowdpg.flowdpg_loss, x0=x0[mine], t=t[mine])
     m = train.update(ag, batch, cfg, cfg.n_warmup)  # step N_warmup: lambda = lambda_max
     torch.save({"init": init, "lambda": m["actor/lambda"], "distill": m["actor/distill"],
-                "actor": ag.actor.state_dict(), "head": ag.head.state_dict(),
+                "actor": ag.actor.state_dict(), "head": ag.critic.state_dict(),
                 "actor_grad": {n: p.grad for n, p in ag.actor.named_parameters()
                                if p.grad is not None},
-                "head_grad": {n: p.grad for n, p in ag.head.named_parameters()
+                "head_grad": {n: p.grad for n, p in ag.critic.named_parameters()
                               if p.grad is not None}},
                os.path.join(out, f"step_w{world}_rank{rank}.pt"))
     distributed.shutdown()
@@ -229,10 +229,10 @@ def test_torchrun_toy_with_two_rollout_workers_then_resume(tmp_path):
     assert p.stdout.count("[eval]") == 3                             # rank 0 alone evaluates
     log = [json.loads(l) for l in open(os.path.join(run, "metrics.jsonl"))]
     assert len({(l["phase"], l["step"]) for l in log}) == len(log)   # one writer: no line twice
-    st = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
-    assert len(st["rank_states"]) == 2 and len(st["on_buf"]["s"]) > 0
+    ckpt = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
+    assert len(ckpt["rank_states"]) == 2 and len(ckpt["on_buf"]["s"]) > 0
     # each rank its own draws
-    assert not torch.equal(st["rank_states"][0]["gen"], st["rank_states"][1]["gen"])
+    assert not torch.equal(ckpt["rank_states"][0]["gen"], ckpt["rank_states"][1]["gen"])
     # --resume under torchrun: every phase is found finished, the table is printed again
     p = torchrun(args + ["--resume"])
     assert p.returncode == 0, p.stderr[-3000:]

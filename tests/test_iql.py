@@ -129,15 +129,15 @@ def test_critic_dropout_acts_in_the_critic_losses_only():
     cfg, _ = train.parse_args(["--env", "toy", "--critic-dropout", "0.5", "--critic-hidden", "16"])
     ag = train.make_agent(cfg, 5, 2, "flowdpg")
     count = lambda net: sum(isinstance(m, torch.nn.Dropout) for m in net)
-    assert ([count(n) for n in (ag.head.v, ag.head.q1, ag.head.q2, ag.head.q1_target)]
+    assert ([count(n) for n in (ag.critic.v, ag.critic.q1, ag.critic.q2, ag.critic.q1_target)]
             == [0, 3, 3, 3])
-    assert not ag.head.training
+    assert not ag.critic.training
     s, a = torch.randn(32, 5), torch.randn(32, cfg.horizon, 2)
-    assert torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))  # eval mode: deterministic
-    ag.head.train()
+    assert torch.equal(ag.critic.q_min(s, a), ag.critic.q_min(s, a))  # eval mode: deterministic
+    ag.critic.train()
     # train mode: the dropout draws
-    assert not torch.equal(ag.head.q_min(s, a), ag.head.q_min(s, a))
-    ag.head.eval()
+    assert not torch.equal(ag.critic.q_min(s, a), ag.critic.q_min(s, a))
+    ag.critic.eval()
     b = {"s": s, "a": a, "r": torch.randn(32), "s_next": torch.randn(32, 5),
          "done": torch.zeros(32)}
     twin = copy.deepcopy(ag)
@@ -145,15 +145,15 @@ def test_critic_dropout_acts_in_the_critic_losses_only():
     for agent, seed in ((ag, 1), (twin, 2)):
         torch.manual_seed(seed)
         train.update(agent, b, cfg, 1, diagnostics=False)
-    assert not ag.head.training  # update leaves it in eval mode
-    assert not torch.equal(ag.head.q1[0].weight, twin.head.q1[0].weight)
+    assert not ag.critic.training  # update leaves it in eval mode
+    assert not torch.equal(ag.critic.q1[0].weight, twin.critic.q1[0].weight)
     plain_cfg, _ = train.parse_args(["--env", "toy", "--critic-hidden", "16"])
     plain = train.make_agent(plain_cfg, 5, 2, "flowdpg")
     twin = copy.deepcopy(plain)
     for agent, seed in ((plain, 1), (twin, 2)):    # without dropout the critic's step draws nothing
         torch.manual_seed(seed)
         train.update(agent, b, plain_cfg, 1, diagnostics=False)
-    assert torch.equal(plain.head.q1[0].weight, twin.head.q1[0].weight)
+    assert torch.equal(plain.critic.q1[0].weight, twin.critic.q1[0].weight)
     assert train.iql_cfg(cfg).dropout == 0.5 and train.iql_cfg(plain_cfg).dropout == 0
 
 
@@ -238,7 +238,7 @@ def test_actor_step_uses_the_twin_minimum():
 
     def step(q1, q2):
         agent = copy.deepcopy(base)
-        agent.head.q1, agent.head.q2 = copy.deepcopy(q1), copy.deepcopy(q2)
+        agent.critic.q1, agent.critic.q2 = copy.deepcopy(q1), copy.deepcopy(q2)
         torch.manual_seed(4)
         train.actor_step(agent, b, cfg, 1, diagnostics=False)
         return torch.cat([p.detach().flatten() for p in agent.actor.parameters()])

@@ -35,10 +35,10 @@ def online_steps(monkeypatch):
     seen, real = {}, train.update
 
     def spy(agent, batch, cfg, k, *a, **kw):
-        before = (clone(agent.policy), clone(agent.head))
+        before = (clone(agent.policy), clone(agent.critic))
         metrics = real(agent, batch, cfg, k, *a, **kw)
         if k > cfg.n_off:
-            seen[k - cfg.n_off] = (*before, clone(agent.policy), clone(agent.head))
+            seen[k - cfg.n_off] = (*before, clone(agent.policy), clone(agent.critic))
         return metrics
     monkeypatch.setattr(train, "update", spy)
     return seen

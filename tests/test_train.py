@@ -351,11 +351,11 @@ def test_dsrl_noise_scale_flag_bounds_the_deployed_noise():
     ag = train.make_agent(cfg, 5, 2, "dsrl", base=base)
     assert ag.bcfg.dsrl_noise_scale == 0.5
     # saturate tanh: every coordinate +0.5
-    torch.nn.init.constant_(ag.extra["noise_actor"][-1].bias, 50.0)
+    torch.nn.init.constant_(ag.modules["noise_actor"][-1].bias, 50.0)
     s = torch.randn(3, 5)
-    w = baselines.dsrl_noise(ag.actor, ag.extra, s, ag.bcfg)
+    w = baselines.dsrl_noise(ag.actor, ag.modules, s, ag.bcfg)
     assert w.shape == (3, cfg.horizon, 2) and torch.allclose(w, torch.full_like(w, 0.5))
-    chunk = baselines.sample_chunk("dsrl", ag.actor, ag.extra, s, torch.randn_like(w),
+    chunk = baselines.sample_chunk("dsrl", ag.actor, ag.modules, s, torch.randn_like(w),
                                    cfg.ode_steps, ag.bcfg)
     assert torch.allclose(chunk, sample_actions(base, s, cfg.ode_steps, x0=w), atol=1e-6)
     assert (train.parse_args(["--env", "toy"])[0].dsrl_noise_scale
@@ -371,10 +371,10 @@ def test_pld_scale_and_rlt_beta_flags_reach_the_adapters():
     pld = train.make_agent(cfg, 5, 2, "pld", base=base)
     assert pld.bcfg.pld_scale == 0.02 and pld.bcfg.rlt_beta == 3.0
     # saturate tanh: every coordinate +xi
-    torch.nn.init.constant_(pld.extra["residual"][-1].bias, 50.0)
+    torch.nn.init.constant_(pld.modules["residual"][-1].bias, 50.0)
     s, x0 = torch.randn(3, 5), torch.zeros(3, cfg.horizon, 2)
     a_base = sample_actions(base, s, cfg.ode_steps, x0=x0)
-    chunk = baselines.sample_chunk("pld", pld.actor, pld.extra, s, x0, cfg.ode_steps, pld.bcfg)
+    chunk = baselines.sample_chunk("pld", pld.actor, pld.modules, s, x0, cfg.ode_steps, pld.bcfg)
     assert torch.allclose(chunk, (a_base + 0.02).clamp(-1, 1), atol=1e-6)
     rlt = train.make_agent(cfg, 5, 2, "rlt", base=base)
     assert rlt.bcfg.rlt_beta == 3.0
@@ -859,12 +859,13 @@ def test_a_baseline_checkpoint_restores_its_own_modules(tmp_path):
     base = train.make_agent(cfg, 5, 2, "bc").actor
     ag = train.make_agent(cfg, 5, 2, "dsrl", base=base)
     with torch.no_grad():
-        for p in ag.extra["noise_actor"].parameters():
+        for p in ag.modules["noise_actor"].parameters():
             p.add_(1.0)
     checkpoints.save_ckpt(str(tmp_path / "ck.pt"), ag, "dsrl_offline", 3, {})
     fresh = train.make_agent(cfg, 5, 2, "dsrl", base=base)
     checkpoints.load_ckpt(str(tmp_path / "ck.pt"), fresh)
-    for p, q in zip(ag.extra["noise_actor"].parameters(), fresh.extra["noise_actor"].parameters()):
+    for p, q in zip(ag.modules["noise_actor"].parameters(),
+                    fresh.modules["noise_actor"].parameters()):
         assert torch.equal(p, q)
 
 

@@ -91,7 +91,7 @@ def agents_for(cfg, obs_dim, act_dim):
                 agent.actor_fwd, agent.critic_fwd = (Compiled(agent.actor),
                                                      Compiled(agent.critic_obj))
             if path == "twin":
-                agent.head.q_both = types.MethodType(twin_q_both, agent.head)
+                agent.critic.q_both = types.MethodType(twin_q_both, agent.critic)
             out[(path, method)] = agent
     return out
 

@@ -41,14 +41,15 @@ def extend(src, dst, n_off):
         raise ValueError(f"--n-off {n_off} must be larger than {src}'s {cfg.n_off}")
     offline = sorted(glob.glob(os.path.join(src, "ckpt_*_offline.pt")))
     states = {p: safe_load(p, "checkpoint") for p in offline}
-    if not offline or not all(st.get("done") and st["step"] == cfg.n_off for st in states.values()):
+    finished = [ckpt.get("done") and ckpt["step"] == cfg.n_off for ckpt in states.values()]
+    if not offline or not all(finished):
         raise ValueError(f"{src}: its offline phases have not all finished at N_off {cfg.n_off}")
     if os.path.exists(dst) and os.listdir(dst):
         raise ValueError(f"{dst} already exists and is not empty: pass a new folder")
     cfg = dataclasses.replace(cfg, n_off=n_off, run_dir=dst, resume=True, plots=False).validate()
     os.makedirs(dst, exist_ok=True)
-    for p, st in states.items():  # unfinished: train_phase goes on from st["step"]
-        torch.save({**st, "done": False}, os.path.join(dst, os.path.basename(p)))
+    for p, ckpt in states.items():  # unfinished: train_phase goes on from st["step"]
+        torch.save({**ckpt, "done": False}, os.path.join(dst, os.path.basename(p)))
     lines = [line for line in open(os.path.join(src, "metrics.jsonl"))
              if line.strip() and json.loads(line)["phase"].endswith("_offline")]
     open(os.path.join(dst, "metrics.jsonl"), "w").writelines(lines)
