@@ -21,10 +21,11 @@ from rollouts import RolloutWorker, evaluate, make_policy, rollout
 def start_workers(phase, agent, cfg, norm):
     """Online, with --async-rollouts: the rollout workers (rank 0 holds them), each its own seed
     stream."""
-    use_worker = cfg.async_rollouts and not agent.modules and agent.method != "recap"
+    chunk = baselines.BASELINES.get(agent.method, {}).get("chunk", baselines.ode_chunk)
+    use_worker = cfg.async_rollouts and not agent.modules and chunk is baselines.ode_chunk
     if cfg.async_rollouts and not use_worker:
-        print(f"[{phase.name}] in-process rollouts: the rollout worker runs the flow methods' "
-              "policies only")
+        print(f"[{phase.name}] in-process rollouts: the rollout worker runs the plain ODE "
+              "policies only (no modules of their own)")
     if use_worker and WORLD.rank == 0:
         phase.workers = [RolloutWorker(cfg, norm, phase.deployed,
                                        seed_stream(cfg.seed, "online_episodes",

@@ -221,3 +221,24 @@ def test_readme_is_short_and_links_the_paper():
     assert len(text.splitlines()) <= 300
     assert "https://flowdpg.github.io" in text and "@article{" in text
     assert os.path.getsize(os.path.join(ROOT, "docs", "figures", "toy_rollouts.png")) > 10_000
+
+
+def test_methods_are_read_from_one_table():
+    """The pipeline asks the table of methods (methods.METHODS, baselines.BASELINES) what a method
+    does, never its name: no `method == "..."` or `method in (...)` test in the modules a run
+    goes through; every entry names functions; train.py, Algorithm 1, stays under 500 lines."""
+    import baselines
+    import config
+    import methods
+    name_test = re.compile(r"method\s*(==|!=)\s*[\"']|method\s+(not\s+)?in\s+[(\[{]")
+    for f in ("train.py", "methods.py", "baselines.py", "online.py", "phase.py", "rollouts.py",
+              "checkpoints.py"):
+        hits = [line.strip() for line in open(os.path.join(ROOT, f)) if name_test.search(line)]
+        assert not hits, (f, hits)
+    assert tuple(methods.METHODS) == config.METHODS
+    assert all(callable(m["actor"]) and set(m) == {"actor", "critic", "online", "dpg"}
+               for m in methods.METHODS.values())
+    for name, entry in baselines.BASELINES.items():
+        assert all(callable(entry[k]) for k in ("modules", "update", "chunk")), name
+        assert entry["family"] in ("value-conditioning", "auxiliary-module", "critic-gradient")
+    assert len(open(os.path.join(ROOT, "train.py")).read().splitlines()) < 500
