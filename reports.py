@@ -138,7 +138,7 @@ def plot_learning_curve(ax, curve, colors):
     ax.legend(fontsize=7)
 
 
-def plot_toy_rollouts(results, policies, head, norm, out, v_label):
+def plot_toy_rollouts(results, policies, critic, norm, out, v_label):
     """Top: rollout paths of each method over the learned value landscape V_psi (key held,
     time 0.3).  Bottom: action samples, 16 chunks drawn by the ODE sampler at each of 6 fixed
     states, as the paths p + STEP * cumsum(a) they would trace in free motion."""
@@ -148,8 +148,8 @@ def plot_toy_rollouts(results, policies, head, norm, out, v_label):
     obs = (np.stack([X.ravel(), Y.ravel(), X.ravel(), Y.ravel(), np.full(X.size, 0.3)], -1)
            .astype(np.float32))
     with torch.no_grad():
-        V = head.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32,
-                                       device=head.v[0].weight.device))
+        V = critic.value(torch.as_tensor(norm.obs(obs), dtype=torch.float32,
+                                         device=critic.v[0].weight.device))
     V = V.cpu().numpy().reshape(X.shape)
     probe = np.array([[0.0, -0.85, 0.0, -0.5, 0.0], [-0.6, -0.3, -0.6, -0.3, 0.3],
                       [0.6, -0.3, 0.6, -0.3, 0.3], [0.0, -0.3, 0.0, -0.3, 0.3],
@@ -202,7 +202,7 @@ def plot_stage_coverage(rollouts, stage_names, out):
     plt.close(fig)
 
 
-def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
+def plot_rollout_values(ep, sarm, critic, norm, horizon, name, out):
     """Along one evaluation rollout (as App. C, fig:sarm_value): SARM's stage z(o_t) and progress
     phi(o_t), and the learned V_psi(s_t) and min_i Q_phi_i(s_t, a_{t:t+H}) with the chunk the policy
     executed."""
@@ -211,11 +211,11 @@ def plot_rollout_values(ep, sarm, head, norm, horizon, name, out):
     z, phi = sarm.predict(obs)
     L = len(ep["actions"])
     idx = np.minimum(np.arange(L)[:, None] + np.arange(horizon)[None], L - 1)
-    dev = head.v[0].weight.device
+    dev = critic.v[0].weight.device
     s = torch.as_tensor(norm.obs(ep["obs"][:-1]), dtype=torch.float32, device=dev)
     a = torch.as_tensor(norm.act(ep["actions"][idx]), dtype=torch.float32, device=dev)
     with torch.no_grad():
-        v, q = head.value(s).cpu().numpy(), head.q_min(s, a).cpu().numpy()
+        v, q = critic.value(s).cpu().numpy(), critic.q_min(s, a).cpu().numpy()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
     a1.plot(phi.numpy(), label="progress phi(o_t)")
     a1b = a1.twinx()
@@ -271,22 +271,22 @@ def table_columns(spec):
                                for c in cols]
 
 
-def markdown_table(head, rows):
-    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] +
+def markdown_table(header, rows):
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] +
                      ["| " + " | ".join(r) + " |" for r in rows])
 
 
 def write_table(results, spec, run, caption, stem="results"):
-    cols, head = table_columns(spec)
+    cols, header = table_columns(spec)
     fmt = lambda c, v: f"{v:.2f}" if c == "return" else f"{100 * v:.0f}%"
-    text = markdown_table(head, [[name] + [fmt(c, r[c]) for c in cols]
+    text = markdown_table(header, [[name] + [fmt(c, r[c]) for c in cols]
                                  for name, r in results.items()])
     print(f"\n{caption}\n{text}\n")
     if run:
         open(os.path.join(run, f"{stem}.md"), "w").write(f"{caption}\n\n{text}\n")
         with open(os.path.join(run, f"{stem}.csv"), "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(head)
+            w.writerow(header)
             w.writerows([[name] + [r[c] for c in cols] for name, r in results.items()])
         json.dump(results, open(os.path.join(run, f"{stem}.json"), "w"), indent=2)
 
@@ -345,7 +345,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
     Writes <stem>.md, <stem>.csv (the per-seed values) and <stem>.json in out_dir.  groups
     {row: family}: a family's heading row goes before its first row (Table main_airpods' layout)."""
-    cols, head = table_columns(spec)
+    cols, header = table_columns(spec)
     rows, seen = [], set()
     for name in all_results[0]:
         fam = (groups or {}).get(name)
@@ -360,7 +360,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
                          else f"{x.mean():.0f} ± {sd:.0f}%")
         rows.append(cells)
     text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} "
-            f"evaluation episodes each\n\n{markdown_table(head, rows)}")
+            f"evaluation episodes each\n\n{markdown_table(header, rows)}")
     if len(all_results) > 1:
         text += "\n\n" + paired_table(all_results, seeds) + "\n\n" + \
             paired_interval_table(all_results, seeds)
@@ -381,7 +381,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     open(os.path.join(out_dir, f"{stem}.md"), "w").write(text + "\n")
     with open(os.path.join(out_dir, f"{stem}.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["seed"] + head)
+        w.writerow(["seed"] + header)
         w.writerows([[sd, name] + [r[name][c] for c in cols]
                      for sd, r in zip(seeds, all_results) for name in r])
     json.dump({"seeds": list(seeds), "results": all_results},
@@ -473,12 +473,12 @@ def write_disturbance_table(out, seed, n, run):
                           for k in names)]
             + [" / ".join(f"{100 * res[k]['success']:.0f}%" for k in names)]
             for fam, res in out.items()]
-    head = ["Disturbance", *names, "Δ", f"stage re-reached ({' / '.join(names)})",
-            f"success over all {n} trials ({' / '.join(names)})"]
+    header = ["Disturbance", *names, "Δ", f"stage re-reached ({' / '.join(names)})",
+              f"success over all {n} trials ({' / '.join(names)})"]
     text = (f"Recovery rates (Table q2_disturbance layout): success among the trials in which the "
             f"disturbance fired (recovered/fired), {n} trials per family, seed {seed}; "
             f"'stage re-reached': the undone stage (adapt_grasp: the next one) was reached again "
-            f"after the disturbance\n\n{markdown_table(head, rows)}")
+            f"after the disturbance\n\n{markdown_table(header, rows)}")
     print(f"\n{text}\n")
     open(os.path.join(run, "disturbance.md"), "w").write(text + "\n")
     cols = ("recovery", "n_recovered", "n_stage_recovered", "n_fired", "success")
