@@ -175,6 +175,10 @@ class Config:
         "the paper)", choices=("all", "d_off", "d_off+success"))
     critic_warmup_on: int = setting(0, "online phase: the first steps update the critics only",
                                     ">= 0")
+    critic_steps_on: int = setting(1, "online phase: critic updates per learner step; the extra "
+                                   "ones on fresh batches, without the actor (a higher update-to-"
+                                   "data ratio for the critics, as in RLPD and WSRL; not in the "
+                                   "paper)", ">= 1")
     freeze_state_embed_online: bool = setting(False, "online phase: keep the DiT's state MLP fixed "
                                               "(Algorithm 1's frozen backbone)")
     n_off: int = setting(10_000, "N_off, offline steps", ">= 1", section="Algorithm 1")

@@ -273,6 +273,10 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                 metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0),
                                  diagnostics=log_step,
                                  actor=not (online and k <= cfg.critic_warmup_on))
+                for _ in range(cfg.critic_steps_on - 1 if online else 0):   # --critic-steps-on
+                    update(agent, mixed_batch(off_buf, phase.on_buf, rank_batch, cfg.online_ratio,
+                                              phase.gen), cfg, k + cfg.n_off, diagnostics=False,
+                           actor=False)
             except FloatingPointError as e:
                 raise FloatingPointError(f"{e} at {name} step {k}/{phase.n_steps or '?'}; stopping "
                                          f"(last checkpoint kept)") from None

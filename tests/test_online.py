@@ -105,6 +105,26 @@ def test_critic_warmup_on_updates_the_critics_alone_first(tmp_path, online_steps
 
 
 @pytest.mark.slow
+def test_critic_steps_on_adds_critic_updates_online_only(tmp_path, monkeypatch):
+    """--critic-steps-on 3: each online step k runs the learner update once with the actor, then
+    twice for the critics alone, on fresh batches; the offline phase is unchanged (one update per
+    step, with the actor)."""
+    real, calls = train.update, []
+
+    def counted(agent, batch, cfg, k, diagnostics=True, actor=True):
+        calls.append((k, actor))
+        return real(agent, batch, cfg, k, diagnostics, actor)
+    monkeypatch.setattr(train, "update", counted)
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--critic-steps-on", "3", "--run-dir", run])
+    offline, online = calls[:20], calls[20:]
+    assert offline == [(k, True) for k in range(1, 21)]
+    assert online == [(20 + k, a) for k in range(1, 11) for a in (True, False, False)]
+    ck = torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"), weights_only=True)
+    assert ck["step"] == 10 and ck["done"]
+
+
+@pytest.mark.slow
 def test_a_nan_loss_stops_the_run_with_phase_step_and_metric(tmp_path, monkeypatch, capsys):
     """A NaN reward in the mini-batch of online step 7 (checkpoints every 5 steps): the command line
     stops with one line naming the phase, its step and the metric; the phase's checkpoint still
