@@ -129,6 +129,7 @@ def _one_step(rank, world, port, out):
 
     import distributed
     import flowdpg
+    import methods
     import toy_env
     import train
     from data import Normalizer, chunk_episodes, label_rewards, to_tensors
@@ -156,7 +157,7 @@ def _one_step(rank, world, port, out):
     x0, t = torch.randn((N_ROWS, *buf["a"].shape[1:]), generator=g), torch.rand(N_ROWS, generator=g)
     batch = {key: v[rows][mine] for key, v in buf.items()}
     # the fixed noise
-    train.flowdpg_loss = functools.partial(flowdpg.flowdpg_loss, x0=x0[mine], t=t[mine])
+    methods.flowdpg_loss = functools.partial(flowdpg.flowdpg_loss, x0=x0[mine], t=t[mine])
     m = train.update(ag, batch, cfg, cfg.n_warmup)  # step N_warmup: lambda = lambda_max
     torch.save({"init": init, "lambda": m["actor/lambda"], "distill": m["actor/distill"],
                 "actor": ag.actor.state_dict(), "head": ag.critic.state_dict(),
