@@ -138,6 +138,9 @@ class Config:
                                  ">= 1")
     critic_layer_norm: bool = setting(IQLConfig.layer_norm, "a LayerNorm in each hidden layer of V "
                                       "and the critics (not in the paper)")
+    critic_ensemble: int = setting(IQLConfig.n_critics, "critics in the ensemble (2: the paper's "
+                                   "twin critics; more: min over a random pair, as REDQ and WSRL; "
+                                   "not in the paper)", ">= 2")
     critic_dropout: float = setting(IQLConfig.dropout, "Dropout in the critics' hidden layers, in "
                                     "their own losses only (not in the paper)", "[0, 1)")
     critic_action_noise: float = setting(IQLConfig.action_noise, "std of the noise added to the "
@@ -296,7 +299,8 @@ def sub_config(cls, cfg, **names):
 def iql_cfg(cfg):
     """The value head's settings (iql.py) of a run's config."""
     return sub_config(IQLConfig, cfg, hidden="critic_hidden", layers="critic_layers",
-                      layer_norm="critic_layer_norm", dropout="critic_dropout")
+                      layer_norm="critic_layer_norm", dropout="critic_dropout",
+                      n_critics="critic_ensemble")
 
 
 def flowdpg_cfg(cfg):

@@ -24,6 +24,10 @@ action_noise (0 by default, not in the paper) adds N(0, action_noise^2) to the c
 Eq. (qloss) regresses Q_phi_i(s, a) at (normalised action units; V's chunk in Eq. vloss stays
 clean): a smoothing of Q over actions, so that grad_a Q follows how the return changes between
 nearby chunks rather than the fit at each data point.
+n_critics (2 by default, the paper's twin critics; more is not in the paper) trains an ensemble of
+N critics on Eq. (qloss), and min_i Q_i becomes the minimum over a pair drawn at random at each
+call, as REDQ (Chen et al. 2021) and WSRL (Zhou et al. 2025) take it: the target's pessimism stays
+that of two critics while the ensemble's spread grows with N.
 """
 import copy
 from dataclasses import dataclass
@@ -45,6 +49,8 @@ class IQLConfig:
     dropout: float = 0.0
     # std of the noise on Eq. (qloss)'s chunk (not in the paper; --critic-action-noise)
     action_noise: float = 0.0
+    # critics in the ensemble; > 2: min over a random pair (not in the paper; --critic-ensemble)
+    n_critics: int = 2
 
 
 def mlp(inp, hidden, layers, out=1, layer_norm=False, dropout=0.0):
@@ -58,7 +64,8 @@ def mlp(inp, hidden, layers, out=1, layer_norm=False, dropout=0.0):
 
 
 class ValueHead(nn.Module):
-    """V_psi(s), twin Q_phi_i(s, a) and their EMA targets (targets are never optimised)."""
+    """V_psi(s), twin Q_phi_i(s, a) (q1, q2; cfg.n_critics > 2: q_more holds the others) and their
+    EMA targets (targets are never optimised)."""
 
     def __init__(self, state_dim, chunk_dim, cfg: IQLConfig):
         super().__init__()
@@ -68,8 +75,13 @@ class ValueHead(nn.Module):
                       dropout=cfg.dropout)
         self.q2 = mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm,
                       dropout=cfg.dropout)
+        self.q_more = nn.ModuleList(
+            mlp(state_dim + chunk_dim, cfg.hidden, cfg.layers, layer_norm=cfg.layer_norm,
+                dropout=cfg.dropout) for _ in range(cfg.n_critics - 2))
         self.q1_target, self.q2_target = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
-        for p in [*self.q1_target.parameters(), *self.q2_target.parameters()]:
+        self.q_more_target = copy.deepcopy(self.q_more)
+        for p in [*self.q1_target.parameters(), *self.q2_target.parameters(),
+                  *self.q_more_target.parameters()]:
             p.requires_grad_(False)
 
     def _sa(self, s, a):
@@ -86,9 +98,24 @@ class ValueHead(nn.Module):
         n1, n2 = (self.q1_target, self.q2_target) if target else (self.q1, self.q2)
         return n1(sa).squeeze(-1), n2(sa).squeeze(-1)
 
+    def q_nets(self, target=False):
+        """The critics (or their targets): [Q_1, Q_2, ...]."""
+        if target:
+            return [self.q1_target, self.q2_target, *self.q_more_target]
+        return [self.q1, self.q2, *self.q_more]
+
+    def q_all(self, s, a, target=False):
+        """[Q_i(s, a)] for every critic of the ensemble: each (B,)."""
+        sa = self._sa(s, a)
+        return [net(sa).squeeze(-1) for net in self.q_nets(target)]
+
     def q_min(self, s, a, target=False):
-        """min_i Q_phi_i(s, a): (B,)."""
-        return torch.minimum(*self.q_both(s, a, target))
+        """min_i Q_phi_i(s, a): (B,); with more than two critics, the min of a random pair."""
+        if not len(self.q_more):
+            return torch.minimum(*self.q_both(s, a, target))
+        i, j = torch.randperm(2 + len(self.q_more))[:2].tolist()
+        nets, sa = self.q_nets(target), self._sa(s, a)
+        return torch.minimum(nets[i](sa).squeeze(-1), nets[j](sa).squeeze(-1))
 
     def value(self, s):
         return self.v(s).squeeze(-1)
@@ -115,7 +142,7 @@ def bootstrap_target(critic: ValueHead, r, s_next, done, gamma, horizon):
 
 
 def critic_loss(critic: ValueHead, s, a, r, s_next, done, gamma, horizon, action_noise=0.0):
-    """Eq. (qloss) summed over both critics; action_noise > 0 regresses Q at
+    """Eq. (qloss) summed over the critics; action_noise > 0 regresses Q at
     a + N(0, action_noise^2)."""
     if r.shape != (s.shape[0],) or done.shape != r.shape or s_next.shape != s.shape:
         raise ValueError(f"critic loss expects r, done (B,) and s_next like s {tuple(s.shape)}; "
@@ -124,8 +151,10 @@ def critic_loss(critic: ValueHead, s, a, r, s_next, done, gamma, horizon, action
     y = bootstrap_target(critic, r, s_next, done, gamma, horizon)
     if action_noise > 0:
         a = a + action_noise * torch.randn_like(a)
-    q1, q2 = critic.q_both(s, a)
-    return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+    if not len(critic.q_more):
+        q1, q2 = critic.q_both(s, a)
+        return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+    return sum((q - y).pow(2).mean() for q in critic.q_all(s, a))
 
 
 class CriticObjective(nn.Module):
@@ -153,5 +182,5 @@ def ema_update(target: nn.Module, source: nn.Module, rho):
 
 
 def update_targets(critic: ValueHead, rho):
-    ema_update(critic.q1_target, critic.q1, rho)
-    ema_update(critic.q2_target, critic.q2, rho)
+    for target, net in zip(critic.q_nets(target=True), critic.q_nets()):
+        ema_update(target, net, rho)

@@ -128,7 +128,7 @@ def make_agent(cfg, obs_dim, act_dim, method, base=None):
     critic = ValueHead(obs_dim, cfg.horizon * act_dim, iql_cfg(cfg)).to(cfg.device).eval()
     opt_actor = torch.optim.AdamW(actor.parameters(), lr=cfg.lr_actor,
                                   weight_decay=cfg.weight_decay, fused=True)
-    critic_params = [*critic.v.parameters(), *critic.q1.parameters(), *critic.q2.parameters()]
+    critic_params = [*critic.v.parameters(), *(p for q in critic.q_nets() for p in q.parameters())]
     opt_critic = torch.optim.AdamW(critic_params, lr=cfg.lr_critic, weight_decay=cfg.weight_decay,
                                    fused=True)
     ema = copy.deepcopy(actor).requires_grad_(False) if cfg.ema_decay > 0 else None

@@ -264,3 +264,51 @@ def test_critic_action_noise_regresses_q_at_the_noisy_chunk():
     torch.manual_seed(1)
     z = torch.randn_like(a)
     assert noisy == critic_loss(head, s, a + 0.3 * z, r, s2, d, 0.99, 4) and noisy != clean
+
+
+def constant_critics(critic, values):
+    """Make critic i output values[i] everywhere (its targets too)."""
+    for net, target, c in zip(critic.q_nets(), critic.q_nets(target=True), values):
+        for m in (net, target):
+            with torch.no_grad():
+                m[-1].weight.zero_()
+                m[-1].bias.fill_(c)
+
+
+def test_critic_ensemble_takes_the_min_over_a_random_pair():
+    """--critic-ensemble 4: four critics, all trained by Eq. (qloss), all in the critic optimiser,
+    all with EMA targets; q_min (V's target and the actor's gradient) is the min of a pair drawn at
+    random per call: with critics 1, 2, 3, 4 it is 1, 2 or 3 with probabilities 1/2, 1/3, 1/6.
+    The default (2) keeps the twin critics' state_dict, so older checkpoints load."""
+    from iql import update_targets
+    twin, four = (ValueHead(3, 4, IQLConfig(hidden=8, layers=2, n_critics=n)) for n in (2, 4))
+    assert {k.split(".")[0] for k in twin.state_dict()} == {"v", "q1", "q2", "q1_target",
+                                                             "q2_target"}
+    assert len(four.q_nets()) == len(four.q_nets(target=True)) == 4
+    s, a = torch.randn(6, 3), torch.randn(6, 4)
+    constant_critics(four, [1.0, 2.0, 3.0, 4.0])
+    torch.manual_seed(0)
+    seen = [four.q_min(s, a, target=t) for t in (False, True) for _ in range(300)]
+    assert all(torch.equal(q, q[:1].expand(6)) for q in seen)          # one pair per call
+    freq = {v: np.mean([q[0].item() == v for q in seen]) for v in (1.0, 2.0, 3.0)}
+    assert sum(freq.values()) == 1.0
+    assert abs(freq[1.0] - 1 / 2) < 0.06 and abs(freq[2.0] - 1 / 3) < 0.06
+    assert abs(freq[3.0] - 1 / 6) < 0.05
+    # every critic is trained by Eq. (qloss), and every target follows its critic
+    four = ValueHead(3, 4, IQLConfig(hidden=8, layers=2, n_critics=4))
+    r, done = torch.randn(6), torch.zeros(6)
+    critic_loss(four, s, a, r, torch.randn(6, 3), done, 0.99, 2).backward()
+    assert all(net[0].weight.grad is not None and net[0].weight.grad.abs().sum() > 0
+               for net in four.q_nets())
+    before = [copy.deepcopy(t.state_dict()) for t in four.q_nets(target=True)]
+    for net in four.q_nets():
+        with torch.no_grad():
+            net[0].weight.add_(1.0)
+    update_targets(four, 0.5)
+    assert all(not torch.equal(b["0.weight"], t[0].weight)
+               for b, t in zip(before, four.q_nets(target=True)))
+    cfg, _ = train.parse_args(["--env", "toy", "--critic-ensemble", "4", "--critic-hidden", "8"])
+    agent = train.make_agent(cfg, 3, 2, "flowdpg")
+    in_opt = {id(p) for p in agent.opt_critic.param_groups[0]["params"]}
+    assert all(id(p) in in_opt for net in agent.critic.q_nets() for p in net.parameters())
+    assert len(agent.critic.q_nets()) == 4
