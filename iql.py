@@ -151,9 +151,6 @@ def critic_loss(critic: ValueHead, s, a, r, s_next, done, gamma, horizon, action
     y = bootstrap_target(critic, r, s_next, done, gamma, horizon)
     if action_noise > 0:
         a = a + action_noise * torch.randn_like(a)
-    if not len(critic.q_more):
-        q1, q2 = critic.q_both(s, a)
-        return (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
     return sum((q - y).pow(2).mean() for q in critic.q_all(s, a))
 
 
