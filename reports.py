@@ -13,6 +13,7 @@ import torch
 from tqdm import tqdm
 
 import toy_env
+from config import NAMES
 from data import ENVS
 
 
@@ -340,11 +341,13 @@ def paired_interval_table(all_results, seeds):
 
 
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None,
-                    title=""):
+                    title="", curves=None):
     """Mean +- sample std over seeds, one row per method (the README table); with each seed's
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
     Writes <stem>.md, <stem>.csv (the per-seed values) and <stem>.json in out_dir.  groups
-    {row: family}: a family's heading row goes before its first row (Table main_airpods' layout)."""
+    {row: family}: a family's heading row goes before its first row (Table main_airpods' layout).
+    curves {seed: {row: [[online episodes, success, Avg], ...]}} (the runs' --eval-every): kept in
+    <stem>.json under "curve" and drawn in <stem>_curves.png."""
     cols, header = table_columns(spec)
     rows, seen = [], set()
     for name in all_results[0]:
@@ -384,9 +387,39 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
         w.writerow(["seed"] + header)
         w.writerows([[sd, name] + [r[name][c] for c in cols]
                      for sd, r in zip(seeds, all_results) for name in r])
-    json.dump({"seeds": list(seeds), "results": all_results},
-              open(os.path.join(out_dir, f"{stem}.json"), "w"), indent=2)
+    out = {"seeds": list(seeds), "results": all_results, **({"curve": curves} if curves else {})}
+    json.dump(out, open(os.path.join(out_dir, f"{stem}.json"), "w"), indent=2)
+    if curves:
+        plot_seed_curves(curves, os.path.join(out_dir, f"{stem}_curves.png"))
     return text
+
+
+def plot_seed_curves(curves, out):
+    """Learning curves over seeds: success against online episodes, one colour per row, a thin line
+    per seed and the mean over the seeds where they share their points."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    rows = list(dict.fromkeys(r for per_row in curves.values() for r in per_row))
+    for i, row in enumerate(rows):
+        color = f"C{i}"
+        runs = [per_row[row] for per_row in curves.values() if row in per_row]
+        xs = [p[0] for p in runs[0]]
+        shared = all([p[0] for p in pts] == xs for pts in runs)
+        for j, pts in enumerate(runs):
+            ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "-", lw=0.6, alpha=0.4,
+                    color=color, label=None if shared or j else f"{row}, {len(runs)} seeds")
+        if shared:
+            mean = np.mean([[100 * p[1] for p in pts] for pts in runs], axis=0)
+            ax.plot(xs, mean, "o-", ms=3, lw=1.5, color=color,
+                    label=f"{row}, mean of {len(runs)} seeds")
+    ax.set_xlabel("online episodes collected", fontsize=8)
+    ax.set_ylabel("Overall, %", fontsize=8)
+    ax.set_ylim(-3, 103)
+    ax.set_title("learning curves: success of the deployed policy (thin: one seed)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
 
 
 def summarize_dir(base):
@@ -412,7 +445,7 @@ def summarize_runs(seed_groups, out_dir):
     resumed copy) are kept once; otherwise the later one is named by the config fields in which its
     run differs from the earlier one's (e.g. "FlowDPG (offline) [alpha=0.0]").  Every seed must give
     the same rows, and its folders the same seed, env, task and episodes."""
-    per_seed, seeds, env_of = [], [], None
+    per_seed, seeds, env_of, curves = [], [], None, {}
     for group in seed_groups:
         merged, origin, seed = {}, {}, None
         for d in group.split(","):
@@ -433,7 +466,10 @@ def summarize_runs(seed_groups, out_dir):
                 raise ValueError(f"{d} is {key} (env, task, obs, evaluation episodes), "
                                  f"{env_of[1]} is {env_of[0]}")
             seed, env_of = cfg["seed"], env_of or (key, d)
+            path = os.path.join(d, "curve.json")
+            phases = json.load(open(path)) if os.path.exists(path) else {}
             for name, r in res.items():
+                row = name
                 if name in merged and merged[name] == r:
                     continue
                 if name in merged:
@@ -442,6 +478,9 @@ def summarize_runs(seed_groups, out_dir):
                             if k not in SAME_RUN_KEYS and cfg.get(k) != base.get(k)]
                     name = f"{name} [{', '.join(diff) or os.path.basename(os.path.normpath(d))}]"
                 merged[name], origin[name] = r, cfg
+                for phase, pts in phases.items():   # the online phase's curve, under its row
+                    if row == f"{NAMES[phase.rsplit('_', 1)[0]]} (+online)":
+                        curves.setdefault(str(cfg["seed"]), {})[name] = pts
         if per_seed and list(merged) != list(per_seed[0]):
             raise ValueError(f"seed {seed} has the rows {list(merged)}, "
                              f"seed {seeds[0]} has {list(per_seed[0])}")
@@ -449,7 +488,7 @@ def summarize_runs(seed_groups, out_dir):
         seeds.append(seed)
     (env, task, obs, n_eval), _ = env_of
     os.makedirs(out_dir, exist_ok=True)
-    summarize_seeds(per_seed, ENVS[env](task, obs), out_dir, seeds, n_eval)
+    summarize_seeds(per_seed, ENVS[env](task, obs), out_dir, seeds, n_eval, curves=curves)
     return per_seed
 
 

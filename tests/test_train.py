@@ -247,6 +247,42 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
         evaluate.main(["summarize", groups[0], groups[1], "--out", out])
 
 
+def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
+    """A run's curve.json (--eval-every) goes into the seeds summary under its +online row's name,
+    the control's under its own, per seed; a run without one adds none; the plot is drawn."""
+    stages = data.ENVS["toy"]("standard")["stage_names"]
+
+    def run(name, seed, rows, curve=None, **cfg):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps(
+            {"env": "toy", "task": "standard", "obs": "state", "eval_episodes": 50, "seed": seed,
+             "run_dir": str(d), **cfg}))
+        (d / "results.json").write_text(json.dumps({k: {**{f"stage/{n}": x for n in stages},
+                                                        "success": x, "avg": x, "return": 0.0}
+                                                    for k, x in rows.items()}))
+        if curve is not None:
+            (d / "curve.json").write_text(json.dumps({"flowdpg_online": curve}))
+        return str(d)
+    groups = [",".join([
+        run(f"bc{sd}", sd, {"BC": 0.5}),
+        run(f"on{sd}", sd, {"FlowDPG (offline)": 0.6, "FlowDPG (+online)": 0.7},
+            [[0, 0.6, 0.8], [8, 0.6 + sd / 10, 0.9]], online_ratio=0.5),
+        run(f"ct{sd}", sd, {"FlowDPG (offline)": 0.6, "FlowDPG (+online)": 0.65},
+            [[0, 0.6, 0.8], [8, 0.5, 0.7 + sd / 10]], online_ratio=0.0)]) for sd in (0, 1)]
+    out = tmp_path / "sum"
+    evaluate.main(["summarize", *groups, "--out", str(out)])
+    curve = json.load(open(out / "summary.json"))["curve"]
+    assert curve == {str(sd): {"FlowDPG (+online)": [[0, 0.6, 0.8], [8, 0.6 + sd / 10, 0.9]],
+                               "FlowDPG (+online) [online_ratio=0.0]":
+                                   [[0, 0.6, 0.8], [8, 0.5, 0.7 + sd / 10]]}
+                     for sd in (0, 1)}
+    assert (out / "summary_curves.png").stat().st_size > 0
+    evaluate.main(["summarize", groups[0].split(",")[0], groups[1].split(",")[0], "--out",
+                   str(tmp_path / "no_curve")])
+    assert "curve" not in json.load(open(tmp_path / "no_curve" / "summary.json"))
+
+
 def test_seed_summary_prints_the_paired_difference(tmp_path):
     spec = data.ENVS["toy"]("standard")
     res = lambda bc, fd: {name: {**{f"stage/{n}": x for n in spec["stage_names"]}, "success": x,
