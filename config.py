@@ -176,6 +176,12 @@ class Config:
         "over: all (Algorithm 1's 1:1 batch), d_off (the demonstrations'), or d_off+success (and "
         "the rows of successful online episodes); L_distill and the critics use every row (not in "
         "the paper)", choices=("all", "d_off", "d_off+success"))
+    online_x1: str = setting(
+        "data", "online phase, with --online-bc-rows d_off or d_off+success: the x1 of L_distill "
+        "on the other rows of D_on: data (the stored chunk, so L_distill also pulls toward it) or "
+        "policy (the policy's own chunk at that state, its deployed weights and x0 rule: the "
+        "critic's shift starts from what the policy does; not in the paper)",
+        choices=("data", "policy"))
     critic_warmup_on: int = setting(0, "online phase: the first steps update the critics only",
                                     ">= 0")
     critic_steps_on: int = setting(1, "online phase: critic updates per learner step; the extra "
@@ -238,6 +244,9 @@ class Config:
             raise ValueError("--online-episodes needs --lr-schedule constant: the phase's length "
                              "in steps is known only when D_on is full, so a cosine over it cannot "
                              "be laid out in advance")
+        if self.online_x1 == "policy" and self.online_bc_rows == "all":
+            raise ValueError("--online-x1 policy needs --online-bc-rows d_off or d_off+success: "
+                             "with all, L_BC would imitate the policy's own chunks")
         if self.online_execute > self.horizon:
             raise ValueError(f"--online-execute {self.online_execute} is longer than the chunk "
                              f"(horizon {self.horizon})")

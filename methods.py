@@ -11,6 +11,7 @@ import baselines
 import config
 import distributed
 from config import flowdpg_cfg
+from dit import euler_integrate
 from flowdpg import add_grads, dpg_adjoint_grad, dpg_bptt_loss, flowdpg_loss
 
 
@@ -23,12 +24,24 @@ def clip_and_step(agent, cfg, metrics):
     return metrics
 
 
+def own_chunks(agent, s, like, cfg):
+    """The policy's own chunks at states s: its deployed weights (the EMA where there is one), the
+    deployment's x0 rule, T Euler steps, no graph."""
+    x0 = torch.zeros_like(like) if cfg.x0_zero else torch.randn_like(like)
+    with torch.no_grad():
+        return euler_integrate(agent.policy, s, x0, cfg.ode_steps)
+
+
 def flow_actor(agent, v, batch, cfg, k, lam, diagnostics):
     """bc (lam = 0) and flowdpg:
-    Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons)."""
-    loss, metrics = flowdpg_loss(v, agent.critic.q_min, batch["s"], batch["a"], lam,
-                                 flowdpg_cfg(cfg), diagnostics=diagnostics,
-                                 bc_mask=batch.get("bc_mask"))
+    Eqs. (project), (qgrad), (adaptive), (target), (flowdpgloss), (cons).  Online, with a bc_mask
+    and --online-x1 policy, the rows outside the mask take the policy's own chunk as x1."""
+    x1, mask = batch["a"], batch.get("bc_mask")
+    if mask is not None and cfg.online_x1 == "policy":
+        x1 = x1.clone()
+        x1[~mask] = own_chunks(agent, batch["s"][~mask], x1[~mask], cfg)
+    loss, metrics = flowdpg_loss(v, agent.critic.q_min, batch["s"], x1, lam, flowdpg_cfg(cfg),
+                                 diagnostics=diagnostics, bc_mask=mask)
     loss.backward()
     return clip_and_step(agent, cfg, metrics)
 

@@ -13,10 +13,14 @@ import pytest
 import torch
 from test_train import ROOT, TINY, children_of, read_metrics, wait_gone
 
+import config
 import data
+import methods
 import online
 import rollouts
 import train
+from dit import euler_integrate
+from flowdpg import flowdpg_loss
 
 
 def clone(module):
@@ -265,3 +269,34 @@ def test_explore_sigma_scales_the_online_collection_s_noise_only():
     drawn, scaled = x0_of(True, 1.0), x0_of(True, 0.3)
     assert abs(drawn).max() > 0.1 and (abs(scaled - 0.3 * drawn) < 1e-6).all()
     assert (x0_of(False, 0.3) == 0).all() and (x0_of(True, 0.0) == 0).all()   # deployment: x0 = 0
+
+
+def test_online_x1_policy_puts_the_policy_s_own_chunk_on_d_on_rows_outside_l_bc():
+    """--online-x1 policy: on the batch's D_on rows outside bc_mask, L_distill's x1 is the policy's
+    own chunk (its deployed weights, x0 = 0, T Euler steps); the masked rows keep the data's.  With
+    data (the default) the stored chunks stay, so far-off D_on actions raise L_distill."""
+    cfg = train.Config(env="toy", horizon=4, dit_dim=16, dit_depth=1, dit_heads=2, ode_steps=3,
+                       critic_hidden=16, device="cpu", x0_zero=True, ema_decay=0.9,
+                       online_bc_rows="d_off", online_x1="policy")
+    torch.manual_seed(0)
+    agent = train.make_agent(cfg, 5, 2, "flowdpg")
+    with torch.no_grad():                                   # the EMA (deployed) apart from theta
+        for p in agent.actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    s, a = torch.randn(8, 5), torch.randn(8, 4, 2)
+    a[4:] = 50.0                                            # D_on rows far from any policy chunk
+    batch = {"s": s, "a": a, "bc_mask": torch.arange(8) < 4}
+    own = euler_integrate(agent.policy, s[4:], torch.zeros(4, 4, 2), 3)
+    expect = {}
+    for name, x1 in (("policy", torch.cat([a[:4], own])), ("data", a)):
+        torch.manual_seed(1)
+        _, expect[name] = flowdpg_loss(agent.actor, agent.critic.q_min, s, x1, 0.2,
+                                       config.flowdpg_cfg(cfg), diagnostics=False,
+                                       bc_mask=batch["bc_mask"])
+    torch.manual_seed(1)
+    got = methods.flow_actor(agent, agent.actor, batch, cfg, 1, 0.2, False)
+    assert got["actor/distill"] == pytest.approx(expect["policy"]["actor/distill"], rel=1e-6)
+    assert got["actor/bc"] == pytest.approx(expect["policy"]["actor/bc"], rel=1e-6)
+    assert expect["data"]["actor/distill"] > 10 * expect["policy"]["actor/distill"]
+    with pytest.raises(ValueError, match="--online-x1 policy needs --online-bc-rows"):
+        dataclasses.replace(cfg, online_bc_rows="all").validate()
