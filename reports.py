@@ -105,12 +105,15 @@ def plot_curves(metrics_path, out):
 
 def learning_curve(rows):
     """{online phase: [(online episodes, success, Avg), ...]} from metrics.jsonl's rows
-    (--eval-every)."""
+    (--eval-every).  Of two points at the same number of episodes (D_on full before the phase's
+    last updates) the later one, the phase's last policy, is kept."""
     out = {}
     for r in rows:
         if "curve/success" in r:
-            out.setdefault(r["phase"], []).append((r["curve/episodes"], r["curve/success"],
-                                                   r["curve/avg"]))
+            pts = out.setdefault(r["phase"], [])
+            if pts and pts[-1][0] == r["curve/episodes"]:
+                pts.pop()
+            pts.append((r["curve/episodes"], r["curve/success"], r["curve/avg"]))
     return out
 
 

@@ -1043,7 +1043,11 @@ def test_the_learning_curve_measures_without_changing_the_run(tmp_path):
             for r in (plain, curved))
     assert all(torch.equal(a[k], b[k]) for k in a)
     curve = json.load(open(os.path.join(curved, "curve.json")))["flowdpg_online"]
-    assert [p[0] for p in curve] == [0, 2, 4, 4] and all(0 <= p[1] <= 1 for p in curve)
+    # D_on holds 4 episodes at the phase's last point too: the later of the two is kept
+    assert [p[0] for p in curve] == [0, 2, 4] and all(0 <= p[1] <= 1 for p in curve)
+    rows = [r for r in read_metrics(curved) if "curve/success" in r]
+    assert [r["curve/episodes"] for r in rows] == [0, 2, 4, 4]
+    assert curve[-1][1] == rows[-1]["curve/success"] and rows[-1]["step"] == 10
     assert not os.path.exists(os.path.join(plain, "curve.json"))
 
 
