@@ -60,6 +60,7 @@ def collect_rollouts(phase, agent, k, cfg, spec, norm, sarm, need=None):
             episodes = stable = stable[:room]
         phase.n_kept += len(stable)
         phase.n_chunks += sum(len(e["plan_starts"]) for e in stable)
+        phase.n_success += sum(bool(e["success"]) for e in stable)
         phase.on_buf, phase.d_on_metrics = add_episodes(
             phase.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
             cfg.oracle_reward, cfg.device, phase.name, cfg.online_execute == 0)

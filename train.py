@@ -294,6 +294,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                     metrics["actor/bc_d_on"] = d_on_bc(phase, agent, cfg, k, rank_batch)
                 if online:                          # the data count and the update-to-data ratio
                     metrics.update({"online/episodes": phase.n_kept,
+                                    "online/success": phase.n_success / max(phase.n_kept, 1),
                                     "online/chunks": phase.n_chunks,
                                     "online/updates_per_chunk": k / max(phase.n_chunks, 1)})
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0,
