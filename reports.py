@@ -401,7 +401,8 @@ def plot_seed_curves(curves, out):
     """Learning curves over seeds: success against online episodes, one colour per row, a thin line
     per seed and the mean over the seeds where they share their points."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    seeds = lambda n: f"{n} seed{'s' * (n > 1)}"
     rows = list(dict.fromkeys(r for per_row in curves.values() for r in per_row))
     for i, row in enumerate(rows):
         color = f"C{i}"
@@ -410,18 +411,18 @@ def plot_seed_curves(curves, out):
         shared = all([p[0] for p in pts] == xs for pts in runs)
         for j, pts in enumerate(runs):
             ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "-", lw=0.6, alpha=0.4,
-                    color=color, label=None if shared or j else f"{row}, {len(runs)} seeds")
+                    color=color, label=None if shared or j else f"{row}, {seeds(len(runs))}")
         if shared:
             mean = np.mean([[100 * p[1] for p in pts] for pts in runs], axis=0)
             ax.plot(xs, mean, "o-", ms=3, lw=1.5, color=color,
-                    label=f"{row}, mean of {len(runs)} seeds")
+                    label=f"{row}, mean of {seeds(len(runs))}")
     ax.set_xlabel("online episodes collected", fontsize=8)
     ax.set_ylabel("Overall, %", fontsize=8)
     ax.set_ylim(-3, 103)
     ax.set_title("learning curves: success of the deployed policy (thin: one seed)", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     fig.tight_layout()
-    fig.savefig(out, dpi=120)
+    fig.savefig(out, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
