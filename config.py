@@ -159,6 +159,10 @@ class Config:
     oracle_reward: bool = setting(False, "reward from the env's privileged stage and progress, not "
                                   "SARM")
     sarm_steps: int = setting(SARMConfig.steps, "SARM's training steps", ">= 1")
+    sarm_disturbed: int = setting(0, "AirPods: SARM's annotated set also takes this many more "
+                                  "demonstrations under a disturbance each, recovered: states "
+                                  "that D_off's demonstrations do not show (they stay out of "
+                                  "D_off; not in the paper)", ">= 0")
     lr_actor: float = setting(1e-4, "actor learning rate", "> 0", section="optimisation")
     lr_critic: float = setting(1e-4, "critics' learning rate", "> 0")
     weight_decay: float = setting(1e-4, "AdamW weight decay", ">= 0")
@@ -263,6 +267,7 @@ class Config:
                 ("--task", self.task, "standard"), ("--obs", self.obs, "state"),
                 ("--max-steps", self.max_steps, 0), ("--demo-noise", self.demo_noise, 1.0),
                 ("--demo-disturbed", self.demo_disturbed, 0),
+                ("--sarm-disturbed", self.sarm_disturbed, 0),
                 ("--demonstrators", self.demonstrators, "expert")):
             if value != default:
                 raise ValueError(f"{flag} is for --env airpods (the toy has one difficulty, one "

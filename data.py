@@ -190,6 +190,19 @@ def offline_demos(cfg):
                                   getattr(cfg, "demonstrators", "expert"), operator_mix(cfg))
 
 
+def sarm_extra_demos(cfg):
+    """--sarm-disturbed N: N more demonstrations, each under one disturbance and recovered, for
+    SARM's annotated set alone.  They are the episodes after D_off's of the dataset with N more
+    disturbed episodes, so none of them is in D_off."""
+    if not getattr(cfg, "sarm_disturbed", 0):
+        return []
+    d_off = cfg.n_demos + getattr(cfg, "demo_disturbed", 0)
+    return env_spec(cfg)["demos"](cfg.n_demos, cfg.seed, cfg.data_dir, cfg.demo_noise,
+                                  d_off - cfg.n_demos + cfg.sarm_disturbed,
+                                  getattr(cfg, "demonstrators", "expert"),
+                                  operator_mix(cfg))[d_off:]
+
+
 def env_spec(cfg):
     """The spec of a run's config (a Config or its saved namespace): its env, task difficulty and
     observation."""

@@ -57,6 +57,7 @@ from data import (
     label_rewards,
     offline_demos,
     sample,
+    sarm_extra_demos,
     to_tensors,
 )
 from distributed import WORLD
@@ -356,7 +357,8 @@ def run_one(cfg):
     obs_dim, act_dim = demos[0]["obs"].shape[1], demos[0]["actions"].shape[1]
 
     # 2. SARM on the annotated subset, frozen; rewards for every chunk, Eq. (chunkreward)
-    annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))]
+    annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))] + \
+        sarm_extra_demos(cfg)               # --sarm-disturbed: recoveries D_off does not show
     sarm, sarm_metrics = train_sarm(*(np.concatenate([e[key] for e in annotated])
                                       for key in ("obs", "stage", "progress")),
                                     len(spec["stage_names"]),

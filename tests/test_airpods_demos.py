@@ -202,3 +202,25 @@ def test_mixed_dataset_names_its_operators_and_is_checked_on_load(tmp_path):
     os.rename(path, tmp_path / "airpods_demos_easy_n3.npz")  # a file under the wrong name
     with pytest.raises(ValueError, match="other demonstrators"):
         data.airpods_demo_episodes(3, 0, str(tmp_path), "easy")
+
+
+def test_sarm_disturbed_adds_recoveries_to_sarm_s_set_that_d_off_does_not_hold(tmp_path):
+    """--sarm-disturbed N: N more disturbed, recovered episodes for SARM alone; they follow D_off's
+    episodes (its --demo-disturbed ones too) in the dataset, so none of them is in D_off."""
+    from types import SimpleNamespace
+
+    import data
+    cfg = SimpleNamespace(env="airpods", task="easy", obs="state", max_steps=0, n_demos=1, seed=0,
+                          data_dir=str(tmp_path), demo_noise=1.0, demo_disturbed=1,
+                          sarm_disturbed=2, demonstrators="expert", operator_mix="1,1,1")
+    d_off, extra = data.offline_demos(cfg), data.sarm_extra_demos(cfg)
+    assert len(d_off) == 2 and len(extra) == 2
+    d = D.load_dataset(str(tmp_path / "airpods_demos_easy_n1_dist3.npz"))
+    assert d["meta"]["episode_disturbances"] == [None, "regrasp", "reopen", "reinsert"]
+    same = lambda a, b: a["obs"].shape == b["obs"].shape and np.allclose(a["obs"], b["obs"])
+    full = data.offline_demos(SimpleNamespace(**{**vars(cfg), "demo_disturbed": 3}))
+    assert same(full[1], d_off[1]) and same(full[2], extra[0]) and same(full[3], extra[1])
+    assert not any(same(e, x) for e in d_off for x in extra)
+    for e in extra:                              # each undoes a stage and then finishes the task
+        assert np.any(np.diff(e["stage"]) < 0) and e["stage"][-1] == 8
+    assert data.sarm_extra_demos(SimpleNamespace(**{**vars(cfg), "sarm_disturbed": 0})) == []

@@ -339,6 +339,8 @@ def test_kill_and_resume_loses_nothing(tmp_path):
     (["--max-steps", "50"], "--max-steps is for --env airpods"),
     (["--demo-disturbed", "4"], "--demo-disturbed is for --env airpods"),
     (["--env", "airpods", "--demo-disturbed", "-1"], "--demo-disturbed must be >= 0, got -1"),
+    (["--sarm-disturbed", "4"], "--sarm-disturbed is for --env airpods"),
+    (["--online-x1", "policy"], "--online-x1 policy needs --online-bc-rows d_off"),
     (["--env", "airpods", "--obs", "pixels"], "invalid choice: 'pixels'"),
     (["--device", "cuda:7"], "CUDA is not available")])
 def test_bad_cli_input_gets_one_line_message(argv, msg, capsys):
