@@ -74,7 +74,9 @@ def main(argv=None):
                              len(spec["stage_names"]),
                              sub_config(SARMConfig, cfg, steps="sarm_steps"), seed=cfg.seed,
                              log=lambda *a, **k: None)
-        rows.append((f"{n_ann} demonstrations" + (f" + {n} recovered" if n else ""),
+        states = sum(len(e["stage"]) for e in annotated)
+        rows.append((f"{n_ann} demonstrations" + (f" + {n} recovered" if n else "")
+                     + f" ({states} states)",
                      stage_accuracy(sarm, held_out), stage_accuracy(sarm, episodes),
                      stage_accuracy(sarm, failed), stage_accuracy(sarm, episodes, stage0)))
     print(f"\n{args.run} ({args.phase}): SARM's stage accuracy (share of states whose stage it "
@@ -82,7 +84,7 @@ def main(argv=None):
     print("| SARM's annotated set | held-out demonstrations | rollouts | failed rollouts | "
           "rollout states of true stage 0 |\n|---|---|---|---|---|")
     for name, *acc in rows:
-        print(f"| {name} | " + " | ".join(f"{a:.2f}" for a in acc) + " |")
+        print(f"| {name} | " + " | ".join(f"{a:.3f}" for a in acc) + " |")
     return rows
 
 
