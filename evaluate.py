@@ -12,6 +12,7 @@ ODE solve alone.
     python evaluate.py summarize runs/airpods-all      # mean +- std of runs/airpods-all/s<seed>/
     python evaluate.py summarize runs/bc-s0,runs/fd-s0 runs/bc-s1,runs/fd-s1 --out runs/summary
                                                                            # RUN,RUN per seed
+        [--paired-from "FlowDPG (offline)"]      # and the paired differences from that row
 """
 import argparse
 import os
@@ -48,6 +49,9 @@ def parse_args(argv=None):
                       "(one method per folder)")
     summ.add_argument("--out", default=os.path.join("runs", "summary"),
                       help="where RUN,RUN tables are written")
+    summ.add_argument("--paired-from", action="append", default=[], metavar="ROW",
+                      help="also the paired differences from this row, with their "
+                      "intervals (e.g. 'FlowDPG (offline)'); repeatable")
     for sp in (pol, dis, summ):
         sp.error = p.error
     args = p.parse_args(argv)
@@ -70,8 +74,8 @@ def main(argv=None):
     one = args.runs[0]
     if (len(args.runs) == 1 and "," not in one
             and not os.path.exists(os.path.join(one, "results.json"))):
-        return summarize_dir(one)
-    return summarize_runs(args.runs, args.out)
+        return summarize_dir(one, args.paired_from)
+    return summarize_runs(args.runs, args.out, args.paired_from)
 
 
 if __name__ == "__main__":

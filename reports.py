@@ -327,30 +327,36 @@ def paired_interval(d, level=0.95, resamples=10_000):
     return float(ci.low), float(ci.high)
 
 
-def paired_interval_table(all_results, seeds):
-    """Each method's mean paired difference in Overall from the first row, with its 95 % bootstrap
-    interval over the seeds (paired_interval): a claim "above the first row" needs the interval
-    above 0."""
+def paired_interval_table(all_results, seeds, base=None):
+    """Each other method's mean paired difference in Overall from the row base (default: the
+    first), with its 95 % bootstrap interval over the seeds (paired_interval): a claim "above base"
+    needs the interval above 0."""
     names = list(all_results[0])
+    base = names[0] if base is None else base
+    if base not in names:
+        raise ValueError(f"no row {base!r} to pair against; the rows are {names}")
     pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
     rows = []
-    for n in names[1:]:
-        d = pct[n] - pct[names[0]]
+    for n in names:
+        if n == base:
+            continue
+        d = pct[n] - pct[base]
         lo, hi = paired_interval(d)
         rows.append([n, f"{d.mean():+.1f}", f"[{lo:+.1f}, {hi:+.1f}]"])
-    return (f"Paired difference in Overall from {names[0]} over seeds {seeds}, with its 95 % "
+    return (f"Paired difference in Overall from {base} over seeds {seeds}, with its 95 % "
             f"bootstrap interval (scipy.stats.bootstrap, percentile, 10,000 resamples)\n\n"
-            + markdown_table(["method", f"− {names[0]}, points", "95 % interval"], rows))
+            + markdown_table(["method", f"− {base}, points", "95 % interval"], rows))
 
 
 def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", groups=None,
-                    title="", curves=None):
+                    title="", curves=None, paired_from=()):
     """Mean +- sample std over seeds, one row per method (the README table); with each seed's
     <out_dir>/s<seed>/disturbance.json present, also Table q2_disturbance pooled over the seeds.
     Writes <stem>.md, <stem>.csv (the per-seed values) and <stem>.json in out_dir.  groups
     {row: family}: a family's heading row goes before its first row (Table main_airpods' layout).
     curves {seed: {row: [[online episodes, success, Avg], ...]}} (the runs' --eval-every): kept in
-    <stem>.json under "curve" and drawn in <stem>_curves.png."""
+    <stem>.json under "curve" and drawn in <stem>_curves.png.  paired_from: rows from which a
+    paired-interval table is also given (the first row's always is)."""
     cols, header = table_columns(spec)
     rows, seen = [], set()
     for name in all_results[0]:
@@ -368,8 +374,9 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     text = (f"{title}{': ' if title else ''}mean ± sample std over seeds {seeds}, {n_eval} "
             f"evaluation episodes each\n\n{markdown_table(header, rows)}")
     if len(all_results) > 1:
-        text += "\n\n" + paired_table(all_results, seeds) + "\n\n" + \
-            paired_interval_table(all_results, seeds)
+        text += "\n\n" + paired_table(all_results, seeds) + "".join(
+            "\n\n" + paired_interval_table(all_results, seeds, base)
+            for base in dict.fromkeys([None, *paired_from]))
     dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]
@@ -426,7 +433,7 @@ def plot_seed_curves(curves, out):
     plt.close(fig)
 
 
-def summarize_dir(base):
+def summarize_dir(base, paired_from=()):
     """`evaluate.py summarize DIR`: the seeds table of finished runs DIR/s<seed>/ (run separately,
     e.g. in parallel)."""
     runs = (sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
@@ -434,7 +441,7 @@ def summarize_dir(base):
             if os.path.isdir(base) else [])
     if not runs:
         raise FileNotFoundError(f"{base} has no finished runs s<seed>/results.json")
-    return summarize_runs([os.path.join(base, d) for d in runs], base)
+    return summarize_runs([os.path.join(base, d) for d in runs], base, paired_from)
 
 
 # fields that do not name a variant: where and how a run ran, and the Table q2 trials,
@@ -442,7 +449,7 @@ def summarize_dir(base):
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
-def summarize_runs(seed_groups, out_dir):
+def summarize_runs(seed_groups, out_dir, paired_from=()):
     """`evaluate.py summarize RUN[,RUN ...]` per seed: the seeds table of runs made one method per
     folder.  Each argument is one seed: its folders' results.json rows are merged, in the order
     given.  A row name met again keeps both: identical results (an offline phase re-evaluated in a
@@ -492,7 +499,12 @@ def summarize_runs(seed_groups, out_dir):
         seeds.append(seed)
     (env, task, obs, n_eval), _ = env_of
     os.makedirs(out_dir, exist_ok=True)
-    summarize_seeds(per_seed, ENVS[env](task, obs), out_dir, seeds, n_eval, curves=curves)
+    names = list(per_seed[0])
+    missing = [b for b in paired_from if b not in names]
+    if missing:
+        raise ValueError(f"--paired-from {missing[0]!r}: no such row; the rows are {names}")
+    summarize_seeds(per_seed, ENVS[env](task, obs), out_dir, seeds, n_eval, curves=curves,
+                    paired_from=paired_from)
     return per_seed
 
 

@@ -278,6 +278,15 @@ def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
                                    [[0, 0.6, 0.8], [8, 0.5, 0.7 + sd / 10]]}
                      for sd in (0, 1)}
     assert (out / "summary_curves.png").stat().st_size > 0
+    # --paired-from: the differences from the offline row and from the control, besides BC's
+    evaluate.main(["summarize", *groups, "--out", str(out), "--paired-from", "FlowDPG (offline)",
+                   "--paired-from", "FlowDPG (+online) [online_ratio=0.0]"])
+    text = open(out / "summary.md").read()
+    assert text.count("Paired difference in Overall from") == 3
+    assert "| FlowDPG (+online) | +10.0 | [+10.0, +10.0] |" in text           # from the offline row
+    assert "| FlowDPG (+online) | +5.0 | [+5.0, +5.0] |" in text               # from the control
+    with pytest.raises(ValueError, match="--paired-from 'AWR': no such row"):
+        evaluate.main(["summarize", *groups, "--out", str(out), "--paired-from", "AWR"])
     evaluate.main(["summarize", groups[0].split(",")[0], groups[1].split(",")[0], "--out",
                    str(tmp_path / "no_curve")])
     assert "curve" not in json.load(open(tmp_path / "no_curve" / "summary.json"))
