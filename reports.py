@@ -3,6 +3,7 @@ rollout), the tables in the paper's layouts (Table main_airpods per run and over
 q2_disturbance) as Markdown/CSV/JSON, and the seed summaries of `evaluate.py summarize`.
 """
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -13,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 import toy_env
-from config import NAMES
+from config import NAMES, Config
 from data import ENVS
 
 
@@ -446,6 +447,7 @@ def summarize_dir(base, paired_from=()):
 
 # fields that do not name a variant: where and how a run ran, and the Table q2 trials,
 # which train nothing
+CONFIG_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
@@ -485,8 +487,10 @@ def summarize_runs(seed_groups, out_dir, paired_from=()):
                     continue
                 if name in merged:
                     base = origin[name]
-                    diff = [f"{k}={cfg.get(k)}" for k in sorted(cfg)
-                            if k not in SAME_RUN_KEYS and cfg.get(k) != base.get(k)]
+                    # a field an older run's config lacks has its default
+                    value = lambda c, k: c.get(k, CONFIG_DEFAULTS.get(k))
+                    diff = [f"{k}={value(cfg, k)}" for k in sorted(set(cfg) | set(base))
+                            if k not in SAME_RUN_KEYS and value(cfg, k) != value(base, k)]
                     name = f"{name} [{', '.join(diff) or os.path.basename(os.path.normpath(d))}]"
                 merged[name], origin[name] = r, cfg
                 for phase, pts in phases.items():   # the online phase's curve, under its row

@@ -249,7 +249,8 @@ def test_summarize_merges_one_method_per_folder_and_names_a_variant_by_its_confi
 
 def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
     """A run's curve.json (--eval-every) goes into the seeds summary under its +online row's name,
-    the control's under its own, per seed; a run without one adds none; the plot is drawn."""
+    the control's under its own, per seed; a run without one adds none; the plot is drawn; a field
+    an older run's config lacks counts as its default when a variant is named."""
     stages = data.ENVS["toy"]("standard")["stage_names"]
 
     def run(name, seed, rows, curve=None, **cfg):
@@ -268,8 +269,10 @@ def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
         run(f"bc{sd}", sd, {"BC": 0.5}),
         run(f"on{sd}", sd, {"FlowDPG (offline)": 0.6, "FlowDPG (+online)": 0.7},
             [[0, 0.6, 0.8], [8, 0.6 + sd / 10, 0.9]], online_ratio=0.5),
+        # a newer run names a field the first one's config lacks, at its default: no variant
         run(f"ct{sd}", sd, {"FlowDPG (offline)": 0.6, "FlowDPG (+online)": 0.65},
-            [[0, 0.6, 0.8], [8, 0.5, 0.7 + sd / 10]], online_ratio=0.0)]) for sd in (0, 1)]
+            [[0, 0.6, 0.8], [8, 0.5, 0.7 + sd / 10]], online_ratio=0.0, online_x1="data")])
+              for sd in (0, 1)]
     out = tmp_path / "sum"
     evaluate.main(["summarize", *groups, "--out", str(out)])
     curve = json.load(open(out / "summary.json"))["curve"]
