@@ -1,5 +1,6 @@
 """tools/airpods_critic_check.steered_sampler, check (e): the deployed chunk shifted along grad_a Q
-by Eq. (adaptive)."""
+by Eq. (adaptive); tools/sarm_check's stage accuracy."""
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -91,3 +92,19 @@ def test_random_steer_has_the_same_size_in_a_direction_independent_of_the_critic
     assert not torch.allclose(shift(h1, 3), shift(h1, 4))
     grad = steered_sampler(actor, h1, T, 0.1, 1e-6)(s, x0) - plain
     assert not torch.allclose(grad, shift(h1, 3), atol=1e-3)
+
+
+def test_sarm_check_scores_the_stage_sarm_names_against_the_privileged_one():
+    """tools.sarm_check.stage_accuracy: the share of the selected states whose predicted stage is
+    the true one (over all states, and over the states of true stage 0 alone)."""
+    from tools.sarm_check import stage_accuracy
+
+    class Sarm:                   # names stage 1 wherever the first observation number is positive
+        def predict(self, obs):
+            return (obs[:, 0] > 0).long(), torch.zeros(len(obs))
+    ep = lambda first, stage: {"obs": np.array([[f] for f in first], float),
+                               "stage": np.array(stage)}
+    eps = [ep([1, 1, -1], [1, 1, 0]), ep([1, -1], [0, 0])]   # right: 1, 1, 0 | wrong, right
+    assert stage_accuracy(Sarm(), eps) == 4 / 5
+    assert stage_accuracy(Sarm(), eps, lambda e, z: z == 0) == 2 / 3
+    assert np.isnan(stage_accuracy(Sarm(), eps, lambda e, z: z == 5))
