@@ -334,8 +334,6 @@ def paired_interval_table(all_results, seeds, base=None):
     needs the interval above 0."""
     names = list(all_results[0])
     base = names[0] if base is None else base
-    if base not in names:
-        raise ValueError(f"no row {base!r} to pair against; the rows are {names}")
     pct = {n: np.array([r[n]["success"] for r in all_results]) * 100 for n in names}
     rows = []
     for n in names:
@@ -445,9 +443,10 @@ def summarize_dir(base, paired_from=()):
     return summarize_runs([os.path.join(base, d) for d in runs], base, paired_from)
 
 
+# a field an older run's config lacks has its default
+CONFIG_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 # fields that do not name a variant: where and how a run ran, and the Table q2 trials,
 # which train nothing
-CONFIG_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
@@ -487,7 +486,6 @@ def summarize_runs(seed_groups, out_dir, paired_from=()):
                     continue
                 if name in merged:
                     base = origin[name]
-                    # a field an older run's config lacks has its default
                     value = lambda c, k: c.get(k, CONFIG_DEFAULTS.get(k))
                     diff = [f"{k}={value(cfg, k)}" for k in sorted(set(cfg) | set(base))
                             if k not in SAME_RUN_KEYS and value(cfg, k) != value(base, k)]
