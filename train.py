@@ -260,8 +260,10 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             if online and not budget:
                 # D_on <- rollouts of pi_deployed
                 collect_rollouts(phase, agent, k, cfg, spec, norm, sarm)
-            if curve and phase.n_kept >= next_curve:
-                # logged at step k, after k - 1 updates
+            # logged at step k, after k - 1 updates; once an episode budget's D_on is full the
+            # phase's last point (below) stands for its size, so it is not evaluated twice
+            if (curve and phase.n_kept >= next_curve
+                    and not (budget and phase.n_kept >= cfg.online_episodes)):
                 curve_point(phase, agent, cfg, spec, norm, logger, k)
                 next_curve = due_after(phase.n_kept)
             batch = mixed_batch(off_buf, phase.on_buf, rank_batch, cfg.online_ratio, phase.gen,

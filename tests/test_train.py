@@ -1096,6 +1096,19 @@ def test_an_episode_budget_fixes_the_updates_per_chunk_and_resumes_exactly(tmp_p
 
 
 @pytest.mark.slow
+def test_a_full_episode_budget_is_evaluated_once_at_the_phase_s_end(tmp_path):
+    """Under --online-episodes the learning curve's point for the full D_on is the phase's last
+    policy: it is not also evaluated when D_on fills, before the updates that D_on is owed."""
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--run-dir", run, "--online-episodes", "4",
+                       "--updates-per-chunk", "1", "--eval-every", "2", "--curve-episodes", "2"])
+    rows = [r for r in read_metrics(run) if "curve/success" in r]
+    last = last_online_line(run)
+    assert [r["curve/episodes"] for r in rows] == [0, 2, 4]
+    assert rows[-1]["step"] == last["step"] == int(last["online/chunks"])
+
+
+@pytest.mark.slow
 def test_an_episode_budget_holds_with_the_asynchronous_worker(tmp_path):
     run = str(tmp_path / "run")
     train.main(TINY + ["--method", "flowdpg", "--async-rollouts", "--online-episodes", "6",
