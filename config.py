@@ -158,6 +158,10 @@ class Config:
                                  flag="terminal")
     oracle_reward: bool = setting(False, "reward from the env's privileged stage and progress, not "
                                   "SARM")
+    oracle_reward_on: bool = setting(False, "online phase: D_on's rewards from the env's "
+                                     "privileged stage and progress, D_off's from SARM as "
+                                     "trained (a diagnostic of SARM's labels on the policy's own "
+                                     "states; not in the paper)")
     sarm_steps: int = setting(SARMConfig.steps, "SARM's training steps", ">= 1")
     sarm_disturbed: int = setting(0, "AirPods: SARM's annotated set also takes this many more "
                                   "demonstrations under a disturbance each, recovered: states "

@@ -63,7 +63,8 @@ def collect_rollouts(phase, agent, k, cfg, spec, norm, sarm, need=None):
         phase.n_success += sum(bool(e["success"]) for e in stable)
         phase.on_buf, phase.d_on_metrics = add_episodes(
             phase.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
-            cfg.oracle_reward, cfg.device, phase.name, cfg.online_execute == 0)
+            cfg.oracle_reward or cfg.oracle_reward_on, cfg.device, phase.name,
+            cfg.online_execute == 0)
 
 
 def budget_steps(phase, agent, cfg, spec, norm, sarm):

@@ -300,3 +300,30 @@ def test_online_x1_policy_puts_the_policy_s_own_chunk_on_d_on_rows_outside_l_bc(
     assert expect["data"]["actor/distill"] > 10 * expect["policy"]["actor/distill"]
     with pytest.raises(ValueError, match="--online-x1 policy needs --online-bc-rows"):
         dataclasses.replace(cfg, online_bc_rows="all").validate()
+
+
+@pytest.mark.slow
+def test_oracle_reward_on_relabels_d_on_alone(tmp_path, monkeypatch):
+    """--oracle-reward-on: D_on's rewards are the privileged labels of the rollouts the phase
+    collected (not SARM's), and D_off's are SARM's as before: the offline phase is the run's
+    without the option, weight for weight."""
+    collected = []
+    real = online.rollout
+
+    def spy(spec, policy, seeds, desc=None):
+        eps = real(spec, policy, seeds, desc)
+        collected.extend(eps)
+        return eps
+    monkeypatch.setattr(online, "rollout", spy)
+    plain, relabelled = str(tmp_path / "plain"), str(tmp_path / "relabelled")
+    train.main(TINY + ["--method", "flowdpg", "--run-dir", plain, "--n-on", "0"])
+    cfg, _ = train.parse_args(TINY + ["--method", "flowdpg", "--oracle-reward-on"])
+    train.main(TINY + ["--method", "flowdpg", "--run-dir", relabelled, "--oracle-reward-on"])
+    a, b = (torch.load(os.path.join(r, "policy_flowdpg_offline.pt"), weights_only=True)["actor"]
+            for r in (plain, relabelled))
+    assert same(a, b)
+    ck = torch.load(os.path.join(relabelled, "ckpt_flowdpg_online.pt"), weights_only=True)
+    chunks = data.chunk_episodes([e for e in collected if not e["unstable"]], cfg.horizon)
+    oracle = data.label_rewards(chunks, None, train.sarm_rcfg(cfg), oracle=True)["r"]
+    assert ck["on_buf"]["r"].shape == (len(oracle),)
+    assert torch.allclose(ck["on_buf"]["r"], torch.as_tensor(oracle, dtype=torch.float32))

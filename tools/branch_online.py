@@ -27,7 +27,8 @@ ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explor
                  "online_bc_rows", "online_x1", "online_episodes", "updates_per_chunk",
                  "eval_every", "curve_episodes", "n_sync", "rollout_every", "rollout_episodes",
                  "rollout_workers", "async_rollouts", "critic_warmup_on", "critic_steps_on",
-                 "online_lr_scale", "freeze_state_embed_online", "disturbance_trials")
+                 "online_lr_scale", "freeze_state_embed_online", "oracle_reward_on",
+                 "disturbance_trials")
 
 
 def parse_value(field, text):
