@@ -104,6 +104,10 @@ class Config:
                                   "does)", ">= -1")
     explore_x0: bool = setting(True, "online data collection draws x0 ~ N(0, sigma^2 I) "
                                "(--explore-sigma); off: the deployment's own rule")
+    online_stop_z: float = setting(0.0, "online data collection: an episode is stopped as a "
+                                   "failure (terminal, r_fail) at its first observation with a "
+                                   "z-score beyond this, as an operator stops a robot that leaves "
+                                   "the demonstrated workspace (0: off; not in the paper)", ">= 0")
     explore_sigma: float = setting(1.0, "with --explore-x0: sigma of the online collection's x0 "
                                    "(0: x0 = 0)", ">= 0")
     dit_dim: int = setting(1024, "DiT width", ">= 1")

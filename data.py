@@ -257,8 +257,9 @@ def chunk_episodes(episodes, H, time_in_obs=True, plans_only=False):
     chunkreward).  done (no bootstrap in Eq. qloss) marks success, and the time limit only where
     time is part of the observation (the toy); where it is not (AirPods), a time-limit truncation is
     not a state of the MDP, so its chunk bootstraps through V(o_{t+H}) and only the failure reward
-    r_fail marks it.  plans_only: only the steps at which a rollout sampled a chunk (its
-    "plan_starts"), so that each stored chunk is one executed flow sample."""
+    r_fail marks it.  An episode the operator stopped (rollouts.operator_stop) ends failed: done.
+    plans_only: only the steps at which a rollout sampled a chunk (its "plan_starts"), so that each
+    stored chunk is one executed flow sample."""
     out = {k: [] for k in ("obs", "actions", "next_obs", "done", "success", "failed", "z", "z_next",
                            "phi", "phi_next", "ep_success")}
     for e in episodes:
@@ -269,7 +270,7 @@ def chunk_episodes(episodes, H, time_in_obs=True, plans_only=False):
             out["obs"].append(e["obs"][t])
             out["actions"].append(e["actions"][idx])
             out["next_obs"].append(e["obs"][tn])
-            out["done"].append(done and (e["success"] or time_in_obs))
+            out["done"].append(done and (e["success"] or time_in_obs or e.get("stopped", False)))
             out["success"].append(done and e["success"])
             out["failed"].append(done and not e["success"])
             out["z"].append(e["stage"][t])

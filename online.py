@@ -15,7 +15,7 @@ from config import sarm_rcfg, seed_stream
 from data import add_episodes, sample
 from distributed import WORLD
 from flowdpg import flow_terms, sq_norm
-from rollouts import RolloutWorker, evaluate, make_policy, rollout
+from rollouts import RolloutWorker, evaluate, make_policy, operator_stop, rollout
 
 
 def start_workers(phase, agent, cfg, norm):
@@ -49,7 +49,7 @@ def collect_rollouts(phase, agent, k, cfg, spec, norm, sarm, need=None):
         policy = make_policy(phase.deployed, norm, cfg, phase.pol_gen, sampler, explore=True)
         seeds = [seed_stream(cfg.seed, "online_episodes", phase.n_episodes + i)
                  for i in range(cfg.rollout_episodes)]
-        episodes = rollout(spec, policy, seeds)
+        episodes = rollout(spec, policy, seeds, stop=operator_stop(cfg, norm))
     episodes = distributed.share(episodes)
     if episodes:
         phase.n_episodes += len(episodes)       # every episode drawn: the next env seeds follow on
@@ -61,6 +61,7 @@ def collect_rollouts(phase, agent, k, cfg, spec, norm, sarm, need=None):
         phase.n_kept += len(stable)
         phase.n_chunks += sum(len(e["plan_starts"]) for e in stable)
         phase.n_success += sum(bool(e["success"]) for e in stable)
+        phase.n_stopped += sum(bool(e.get("stopped")) for e in stable)
         phase.on_buf, phase.d_on_metrics = add_episodes(
             phase.on_buf, episodes, cfg.horizon, spec, sarm, sarm_rcfg(cfg), norm,
             cfg.oracle_reward or cfg.oracle_reward_on, cfg.device, phase.name,

@@ -30,6 +30,7 @@ class Phase:
     n_kept: int = 0               # of them, the episodes in D_on (unstable ones are discarded)
     n_chunks: int = 0             # the executed chunks of the episodes in D_on
     n_success: int = 0            # the successful episodes in D_on
+    n_stopped: int = 0            # the episodes in D_on that --online-stop-z ended
     k0: int = 0                   # the last step done (a resumed phase)
     done: bool = False            # --resume found the phase finished
     workers: list = field(default_factory=list)
@@ -66,6 +67,7 @@ def resume_phase(phase, agent):
     phase.n_episodes = ckpt.get("n_eps", 0)
     phase.n_kept, phase.n_chunks = ckpt.get("n_kept", phase.n_episodes), ckpt.get("n_chunks", 0)
     phase.n_success = ckpt.get("n_success", 0)
+    phase.n_stopped = ckpt.get("n_stopped", 0)
     if phase.on_buf is not None and "ep_success" not in phase.on_buf:  # older than the field
         phase.on_buf["ep_success"] = torch.zeros_like(phase.on_buf["r"])
     # one per torchrun rank (distributed.py)
@@ -87,7 +89,8 @@ def save_phase(phase, agent, k):
     policy."""
     state = {"gen": phase.gen.get_state(), "pol_gen": phase.pol_gen.get_state(),
              "on_buf": phase.on_buf, "n_eps": phase.n_episodes, "n_kept": phase.n_kept,
-             "n_chunks": phase.n_chunks, "n_success": phase.n_success, "done": k == phase.n_steps}
+             "n_chunks": phase.n_chunks, "n_success": phase.n_success,
+             "n_stopped": phase.n_stopped, "done": k == phase.n_steps}
     if phase.online:
         state.update(deployed=phase.deployed.state_dict(),
                      deployed_extra=baselines.modules_state_dict(phase.deployed_modules))

@@ -59,10 +59,18 @@ def reached_of(info):
     return np.array(info.get("stage_reached", info["stage_flags"]))
 
 
-def rollout(spec, policy, seeds, desc=None):
+def operator_stop(cfg, norm):
+    """The online collection's stop (--online-stop-z C): obs -> True where some z-score of the
+    normaliser is beyond C (None where C is 0: no stop)."""
+    c = getattr(cfg, "online_stop_z", 0.0)     # a saved run older than the option: no stop
+    return (lambda o: bool(np.abs(norm.z(o)).max() > c)) if c > 0 else None
+
+
+def rollout(spec, policy, seeds, desc=None, stop=None):
     """Run one episode per seed, all envs stepped together chunk by chunk (each chunk executed
     open-loop); the stored actions are the executed ones, clipped to the env's action box, and
-    "plan_starts" the steps at which a chunk was sampled."""
+    "plan_starts" the steps at which a chunk was sampled.  stop (operator_stop): an episode whose
+    observation after a step it flags ends there as a failure, marked "stopped"."""
     envs = [spec["make"]() for _ in seeds]
     episodes = []
     for env, sd in zip(envs, seeds):
@@ -90,8 +98,10 @@ def rollout(spec, policy, seeds, desc=None):
                 e["progress"].append(progress_of(info, spec))
                 e["return"] += r
                 e["flags"] = reached_of(info)
-                if term or trunc:
-                    e["success"], e["unstable"] = info["success"], bool(info.get("unstable", False))
+                e["stopped"] = not (term or trunc) and stop is not None and stop(o)
+                if term or trunc or e["stopped"]:
+                    e["success"] = bool(info["success"]) and not e["stopped"]
+                    e["unstable"] = bool(info.get("unstable", False))
                     e["disturbed"] = bool(info.get("disturbance_fired", False))
                     e["disturb_step"] = int(info.get("disturbance_step", -1))
                     break
@@ -268,7 +278,8 @@ def _rollout_worker(cfg_dict, norm_dict, state, seed0, inbox, outbox, learner_pi
                 return
         actor.load_state_dict({k: torch.from_numpy(v) for k, v in state["weights"].items()})
         episodes = rollout(spec, make_policy(actor, norm, cfg, gen, explore=True),
-                           [seed0 + n + i for i in range(cfg.rollout_episodes)])
+                           [seed0 + n + i for i in range(cfg.rollout_episodes)],
+                           stop=operator_stop(cfg, norm))
         n += len(episodes)
         outbox.put(episodes)
 

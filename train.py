@@ -298,6 +298,7 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
                 if online:                          # the data count and the update-to-data ratio
                     metrics.update({"online/episodes": phase.n_kept,
                                     "online/success": phase.n_success / max(phase.n_kept, 1),
+                                    "online/stopped": phase.n_stopped / max(phase.n_kept, 1),
                                     "online/chunks": phase.n_chunks,
                                     "online/updates_per_chunk": k / max(phase.n_chunks, 1)})
                 logger.log(name, k, {**metrics, "time/elapsed_s": time.time() - t0,

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from test_train import ROOT, TINY, children_of, read_metrics, wait_gone
@@ -327,3 +328,46 @@ def test_oracle_reward_on_relabels_d_on_alone(tmp_path, monkeypatch):
     oracle = data.label_rewards(chunks, None, train.sarm_rcfg(cfg), oracle=True)["r"]
     assert ck["on_buf"]["r"].shape == (len(oracle),)
     assert torch.allclose(ck["on_buf"]["r"], torch.as_tensor(oracle, dtype=torch.float32))
+
+
+def test_online_stop_z_ends_an_episode_failed_at_the_first_far_out_observation():
+    """rollouts.operator_stop (--online-stop-z C): the episode ends at the first observation after
+    a step with a z-score beyond C, not a success, marked stopped; its last chunks are terminal and
+    failed (data.chunk_episodes), and no stored state after the reset lies beyond C.  Without the
+    stop the same episodes run on past such observations."""
+    spec = data.ENVS["toy"]("standard")
+    demos = spec["demos"](6, 0, "data")
+    norm = data.Normalizer.fit(demos)
+    H, c = 4, 2.5
+    A = demos[0]["actions"].shape[1]
+    drift = lambda obs: np.ones((len(obs), H, A), np.float32)      # one corner: walks away
+    cfg = train.Config(env="toy", online_stop_z=c)
+    assert rollouts.operator_stop(train.Config(env="toy"), norm) is None
+    free = rollouts.rollout(spec, drift, [5, 6])
+    stopped = rollouts.rollout(spec, drift, [5, 6], stop=rollouts.operator_stop(cfg, norm))
+    for f, e in zip(free, stopped):
+        z = np.abs(norm.z(f["obs"])).max(1)
+        first = 1 + int(np.argmax(z[1:] > c))      # the reset's observation is the task's start
+        assert z[first] > c and len(f["obs"]) > first + 1 and not f["stopped"]
+        assert len(e["obs"]) == first + 1 and e["stopped"] and not e["success"]
+        assert np.allclose(e["obs"], f["obs"][:first + 1])
+    ch = data.chunk_episodes(stopped, H, time_in_obs=False)
+    timed_out = data.chunk_episodes([{**e, "stopped": False} for e in stopped], H,
+                                    time_in_obs=False)
+    end = np.concatenate([np.arange(len(e["actions"])) + H >= len(e["actions"]) for e in stopped])
+    assert (ch["done"] == end).all() and (ch["failed"] == end).all() and end.sum() == 2 * H
+    assert not timed_out["done"].any()       # a time-out on AirPods bootstraps; a stop does not
+    later = np.concatenate([np.arange(len(e["actions"])) > 0 for e in stopped])
+    assert np.abs(norm.z(ch["obs"][later])).max() <= c < np.abs(norm.z(ch["next_obs"])).max()
+
+
+@pytest.mark.slow
+def test_online_stop_z_reaches_the_online_phase_s_collection(tmp_path):
+    """--online-stop-z: the phase's rollouts are stopped (online/stopped in metrics.jsonl, the
+    share of D_on's episodes); off, none is."""
+    share = {}
+    for c in (0.0, 1.2):                     # 1.2: under the toy's z-scores one step past reset
+        run = str(tmp_path / f"c{c}")
+        train.main(TINY + ["--method", "flowdpg", "--run-dir", run, "--online-stop-z", str(c)])
+        share[c] = [r for r in read_metrics(run) if "online/stopped" in r][-1]["online/stopped"]
+    assert share == {0.0: 0.0, 1.2: 1.0}

@@ -24,6 +24,7 @@ from config import Config
 from train import run_one
 
 ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explore_sigma",
+                 "online_stop_z",
                  "online_bc_rows", "online_x1", "online_episodes", "updates_per_chunk",
                  "eval_every", "curve_episodes", "n_sync", "rollout_every", "rollout_episodes",
                  "rollout_workers", "async_rollouts", "critic_warmup_on", "critic_steps_on",
