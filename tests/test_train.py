@@ -585,6 +585,10 @@ def test_relative_observations_reach_data_env_and_policy(tmp_path, capsys):
     from tools import online_data_check
     ep = [{"actions": np.zeros((3, 1))}, {"actions": np.zeros((2, 1))}]
     np.testing.assert_array_equal(online_data_check.window_starts(ep), [0, 1, 2, 0, 1])
+    z = np.array([[0.0, 12.0], [11.0, 0.0], [0.0, 0.0], [0.0, 30.0]])
+    shares = online_data_check.far_shares(z, np.array([True, False, False, False]), 10)
+    assert [v[0] for v in shares.values()] == [1.0, 2 / 3, 3 / 4]
+    np.testing.assert_allclose(shares["failed episodes"][1], [1 / 3, 1 / 3])
     online_data_check.main([run, "--phase", "bc_offline", "--episodes", "1", "--n", "16"])
     rows = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| D_")]
     assert len(rows) == 5 and rows[0].startswith("| D_off (demonstrations) | all |")

@@ -3,6 +3,11 @@ exploratory rollouts, against L_BC on the demonstrations.
 
     python -m tools.online_data_check runs/RUN [--phase flowdpg_offline] [--episodes 16] [--n 2048]
                                 [--seed 0] [--obs-clip Z]
+    python -m tools.online_data_check runs/RUN --d-on [--z 10]
+
+--d-on reads the D_on that a finished online phase kept (ckpt_<method>_online.pt) and prints, for
+the rows of its successful and of its failed episodes, the share whose state has some z-score
+|z| > --z, and the observation entries (airpods_env.OBS_LAYOUT) most often beyond it.
 
 The online phase of Algorithm alg:main trains the actor on 1:1 batches of D_off and D_on, and on
 AirPods L_BC on those batches is several times its offline value (docs/experiments.md). One
@@ -21,6 +26,7 @@ run's own setting.
 """
 import argparse
 import dataclasses
+import os
 import sys
 from types import SimpleNamespace
 
@@ -51,6 +57,35 @@ def window_starts(episodes):
     return np.concatenate([np.arange(len(e["actions"])) for e in episodes])
 
 
+def far_shares(z, ok, z_max):
+    """{group: (share of rows with some |z| > z_max, (D,) share per entry)} over the rows of
+    successful episodes (ok), of failed ones and of all; z (N, D) absolute z-scores."""
+    out = {}
+    for name, rows in (("successful episodes", ok), ("failed episodes", ~ok), ("all", ok | ~ok)):
+        far = z[rows] > z_max
+        out[name] = ((float(far.any(1).mean()), far.mean(0)) if rows.any()
+                     else (float("nan"), np.zeros(z.shape[1])))
+    return out
+
+
+def d_on_far_states(run, z_max):
+    """--d-on: the far-out states of a finished online phase's D_on, by episode outcome."""
+    cfg, norm = load_run(run, "flowdpg_offline")[:2]
+    path = os.path.join(run, f"ckpt_{cfg.method.split(',')[-1]}_online.pt")
+    if not os.path.exists(path):
+        raise ValueError(f"{run}: no {os.path.basename(path)} (no finished online phase)")
+    buf = torch.load(path, weights_only=True)["on_buf"]
+    z, ok = buf["s"].abs().numpy(), buf["ep_success"].numpy() > 0.5
+    names = [f"{k}[{i - a}]" for k, (a, b) in airpods_env.OBS_LAYOUT.items() for i in range(a, b)]
+    note = f" (z-scores clipped at {norm.clip:g})" if norm.clip > 0 else ""
+    print(f"{run}: D_on holds {len(z)} chunks, {ok.mean():.0%} of them from successful episodes"
+          f"{note}; the share of chunks whose state has some |z| > {z_max:g}:")
+    for name, (share, per) in far_shares(z, ok, z_max).items():
+        top = [i for i in np.argsort(-per)[:6] if per[i] > 0 and i < len(names)]
+        print(f"    {name:20s} {share:6.1%}   most often: "
+              + (", ".join(f"{names[i]} {per[i]:.1%}" for i in top) or "-"))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run")
@@ -62,7 +97,17 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--obs-clip", type=float, default=None,
                    help="clip observation z-scores (default: the run's)")
+    p.add_argument("--d-on", action="store_true",
+                   help="only: the far-out states of the run's finished online phase's D_on")
+    p.add_argument("--z", type=float, default=10.0, help="with --d-on: the z-score called far")
     args = p.parse_args(argv)
+    if args.d_on:
+        try:
+            d_on_far_states(args.run, args.z)
+        except ValueError as e:
+            print(f"online_data_check.py: error: {e}", file=sys.stderr)
+            sys.exit(2)
+        return
     if args.episodes <= 0 or args.n <= 0 or (args.obs_clip is not None and not args.obs_clip >= 0):
         p.error("--episodes and --n must be positive, --obs-clip >= 0")
     try:
