@@ -355,7 +355,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     {row: family}: a family's heading row goes before its first row (Table main_airpods' layout).
     curves {seed: {row: [[online episodes, success, Avg], ...]}} (the runs' --eval-every): kept in
     <stem>.json under "curve" and drawn in <stem>_curves.png.  paired_from: rows from which a
-    paired-interval table is also given (the first row's always is)."""
+    paired-interval table is also given (the first row's always is, once)."""
     cols, header = table_columns(spec)
     rows, seen = [], set()
     for name in all_results[0]:
@@ -375,7 +375,7 @@ def summarize_seeds(all_results, spec, out_dir, seeds, n_eval, stem="summary", g
     if len(all_results) > 1:
         text += "\n\n" + paired_table(all_results, seeds) + "".join(
             "\n\n" + paired_interval_table(all_results, seeds, base)
-            for base in dict.fromkeys([None, *paired_from]))
+            for base in dict.fromkeys([next(iter(all_results[0])), *paired_from]))
     dist_paths = [os.path.join(out_dir, f"s{sd}", "disturbance.json") for sd in seeds]
     if all(os.path.exists(p) for p in dist_paths):
         dist = [json.load(open(p)) for p in dist_paths]

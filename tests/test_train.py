@@ -288,6 +288,8 @@ def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
     assert text.count("Paired difference in Overall from") == 3
     assert "| FlowDPG (+online) | +10.0 | [+10.0, +10.0] |" in text           # from the offline row
     assert "| FlowDPG (+online) | +5.0 | [+5.0, +5.0] |" in text               # from the control
+    evaluate.main(["summarize", *groups, "--out", str(out), "--paired-from", "BC"])  # the first
+    assert open(out / "summary.md").read().count("Paired difference in Overall from") == 1
     with pytest.raises(ValueError, match="--paired-from 'AWR': no such row"):
         evaluate.main(["summarize", *groups, "--out", str(out), "--paired-from", "AWR"])
     evaluate.main(["summarize", groups[0].split(",")[0], groups[1].split(",")[0], "--out",
