@@ -311,8 +311,8 @@ def test_oracle_reward_on_relabels_d_on_alone(tmp_path, monkeypatch):
     collected = []
     real = online.rollout
 
-    def spy(spec, policy, seeds, desc=None):
-        eps = real(spec, policy, seeds, desc)
+    def spy(*args, **kwargs):
+        eps = real(*args, **kwargs)
         collected.extend(eps)
         return eps
     monkeypatch.setattr(online, "rollout", spy)
