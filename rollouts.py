@@ -98,9 +98,9 @@ def rollout(spec, policy, seeds, desc=None, stop=None):
                 e["progress"].append(progress_of(info, spec))
                 e["return"] += r
                 e["flags"] = reached_of(info)
-                e["stopped"] = not (term or trunc) and stop is not None and stop(o)
-                if term or trunc or e["stopped"]:
-                    e["success"] = bool(info["success"]) and not e["stopped"]
+                stopped = not (term or trunc) and stop is not None and stop(o)
+                if term or trunc or stopped:
+                    e["stopped"], e["success"] = stopped, bool(info["success"]) and not stopped
                     e["unstable"] = bool(info.get("unstable", False))
                     e["disturbed"] = bool(info.get("disturbance_fired", False))
                     e["disturb_step"] = int(info.get("disturbance_step", -1))
