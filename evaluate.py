@@ -13,6 +13,7 @@ ODE solve alone.
     python evaluate.py summarize runs/bc-s0,runs/fd-s0 runs/bc-s1,runs/fd-s1 --out runs/summary
                                                                            # RUN,RUN per seed
         [--paired-from "FlowDPG (offline)"]      # and the paired differences from that row
+        [--rename "FlowDPG (+online) [online_ratio=0.0]" "D_off only"]    # a row by another name
 """
 import argparse
 import os
@@ -52,6 +53,9 @@ def parse_args(argv=None):
     summ.add_argument("--paired-from", action="append", default=[], metavar="ROW",
                       help="also the paired differences from this row, with their "
                       "intervals (e.g. 'FlowDPG (offline)'); repeatable")
+    summ.add_argument("--rename", nargs=2, action="append", default=[], metavar=("ROW", "NAME"),
+                      help="show the row ROW as NAME (e.g. a variant named by its config "
+                      "fields); --paired-from takes the new name; repeatable")
     for sp in (pol, dis, summ):
         sp.error = p.error
     args = p.parse_args(argv)
@@ -74,8 +78,8 @@ def main(argv=None):
     one = args.runs[0]
     if (len(args.runs) == 1 and "," not in one
             and not os.path.exists(os.path.join(one, "results.json"))):
-        return summarize_dir(one, args.paired_from)
-    return summarize_runs(args.runs, args.out, args.paired_from)
+        return summarize_dir(one, args.paired_from, args.rename)
+    return summarize_runs(args.runs, args.out, args.paired_from, args.rename)
 
 
 if __name__ == "__main__":

@@ -432,7 +432,7 @@ def plot_seed_curves(curves, out):
     plt.close(fig)
 
 
-def summarize_dir(base, paired_from=()):
+def summarize_dir(base, paired_from=(), rename=()):
     """`evaluate.py summarize DIR`: the seeds table of finished runs DIR/s<seed>/ (run separately,
     e.g. in parallel)."""
     runs = (sorted(d for d in os.listdir(base) if d.startswith("s") and d[1:].isdigit()
@@ -440,7 +440,7 @@ def summarize_dir(base, paired_from=()):
             if os.path.isdir(base) else [])
     if not runs:
         raise FileNotFoundError(f"{base} has no finished runs s<seed>/results.json")
-    return summarize_runs([os.path.join(base, d) for d in runs], base, paired_from)
+    return summarize_runs([os.path.join(base, d) for d in runs], base, paired_from, rename)
 
 
 # a field an older run's config lacks has its default
@@ -450,13 +450,14 @@ CONFIG_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 SAME_RUN_KEYS = ("run_dir", "resume", "data_dir", "device", "plots", "seed", "disturbance_trials")
 
 
-def summarize_runs(seed_groups, out_dir, paired_from=()):
+def summarize_runs(seed_groups, out_dir, paired_from=(), rename=()):
     """`evaluate.py summarize RUN[,RUN ...]` per seed: the seeds table of runs made one method per
     folder.  Each argument is one seed: its folders' results.json rows are merged, in the order
     given.  A row name met again keeps both: identical results (an offline phase re-evaluated in a
     resumed copy) are kept once; otherwise the later one is named by the config fields in which its
     run differs from the earlier one's (e.g. "FlowDPG (offline) [alpha=0.0]").  Every seed must give
-    the same rows, and its folders the same seed, env, task and episodes."""
+    the same rows, and its folders the same seed, env, task and episodes.  rename: (row, name)
+    pairs, each row shown under the new name (curves and paired tables alike)."""
     per_seed, seeds, env_of, curves = [], [], None, {}
     for group in seed_groups:
         merged, origin, seed = {}, {}, None
@@ -500,6 +501,15 @@ def summarize_runs(seed_groups, out_dir, paired_from=()):
         per_seed.append(merged)
         seeds.append(seed)
     (env, task, obs, n_eval), _ = env_of
+    names = list(per_seed[0])
+    new = dict(rename)
+    for old, name in new.items():
+        if old not in names:
+            raise ValueError(f"--rename {old!r}: no such row; the rows are {names}")
+        if (name in names and name not in new) or list(new.values()).count(name) > 1:
+            raise ValueError(f"--rename {old!r} {name!r}: a row is already named {name!r}")
+    per_seed = [{new.get(k, k): r for k, r in merged.items()} for merged in per_seed]
+    curves = {sd: {new.get(k, k): pts for k, pts in rows.items()} for sd, rows in curves.items()}
     os.makedirs(out_dir, exist_ok=True)
     names = list(per_seed[0])
     missing = [b for b in paired_from if b not in names]

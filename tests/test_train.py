@@ -288,6 +288,20 @@ def test_summarize_keeps_each_online_row_s_learning_curve_per_seed(tmp_path):
     assert text.count("Paired difference in Overall from") == 3
     assert "| FlowDPG (+online) | +10.0 | [+10.0, +10.0] |" in text           # from the offline row
     assert "| FlowDPG (+online) | +5.0 | [+5.0, +5.0] |" in text               # from the control
+    # --rename: the control shown by a name of its own, in the tables, the curves and --paired-from
+    evaluate.main(["summarize", *groups, "--out", str(out), "--rename",
+                   "FlowDPG (+online) [online_ratio=0.0]", "D_off only", "--paired-from",
+                   "D_off only"])
+    text = open(out / "summary.md").read()
+    assert "| D_off only | 65 / 65 | 65.0 ± 0.0 | +15 / +15 | +15.0 ± 0.0 |" in text
+    assert "online_ratio=0.0" not in text and "from D_off only" in text
+    assert "| FlowDPG (+online) | +5.0 | [+5.0, +5.0] |" in text
+    assert list(json.load(open(out / "summary.json"))["curve"]["1"]) == \
+        ["FlowDPG (+online)", "D_off only"]
+    for pair, msg in ((["AWR", "x"], "--rename 'AWR': no such row"),
+                      (["BC", "FlowDPG (offline)"], "a row is already named")):
+        with pytest.raises(ValueError, match=msg):
+            evaluate.main(["summarize", *groups, "--out", str(out), "--rename", *pair])
     evaluate.main(["summarize", *groups, "--out", str(out), "--paired-from", "BC"])  # the first
     assert open(out / "summary.md").read().count("Paired difference in Overall from") == 1
     with pytest.raises(ValueError, match="--paired-from 'AWR': no such row"):
