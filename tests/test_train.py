@@ -525,7 +525,7 @@ def test_stage_time_progress_labels():
 
 
 @pytest.mark.slow
-def test_airpods_is_wired_into_the_trainer(tmp_path):
+def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4",
                       "--rollout-every", "4", "--rollout-episodes", "1", "--eval-episodes", "1",
@@ -543,6 +543,30 @@ def test_airpods_is_wired_into_the_trainer(tmp_path):
     assert len([k for k in res["BC"] if k.startswith("stage/")]) == 8
     assert os.path.exists(tmp_path / "data" / "airpods_demos_easy_n3.npz")  # the preset's task
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
+    # tools.airpods_critic_check --refit: a fresh critic of the asked settings on D_off and the D_on
+    # the run kept; D_off rebuilt as train.py built it (SARM trained again gives the same labels)
+    from tools import airpods_critic_check as acc
+    cfg, norm, _, _, saved = checkpoints.load_run(run, "flowdpg_online")
+    sets = acc.parse_critic_sets(["critic_layer_norm=true", "critic_ensemble=3", "tau=0.9"])
+    assert sets == {"critic_layer_norm": True, "critic_ensemble": 3, "tau": 0.9}
+    seen = []
+    spy = lambda off, on, *a: seen.append((len(off["r"]), on and len(on["r"]))) or \
+        train.mixed_batch(off, on, *a)
+    monkeypatch.setattr(acc, "mixed_batch", spy)
+    head = acc.refit_critic(run, cfg, norm, 3, sets)
+    n_on = len(torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"),
+                          weights_only=True)["on_buf"]["r"])
+    n_off = len(data.chunk_episodes(data.offline_demos(cfg), cfg.horizon,
+                                    data.env_spec(cfg)["time_in_obs"])["done"])
+    assert seen == [(n_off, n_on)] * 3 and n_on > 0
+    assert len(head.q_nets()) == 3 and any(isinstance(m, torch.nn.LayerNorm) for m in head.q1)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in saved.q1)
+    seen.clear()
+    acc.refit_critic(run, cfg, norm, 2, {"online_ratio": 0.0})
+    assert seen == [(n_off, None)] * 2
+    for bad in (["alpha=0.1"], ["critic_layer_norm=yes"], ["tau"]):
+        with pytest.raises(ValueError, match="--critic-set"):
+            acc.parse_critic_sets(bad)
     # Table main_airpods' layout
     head = open(os.path.join(run, "results.md")).read().splitlines()[2]
     assert head.split("|")[1:-1][-4:] == [" place case ", " Overall ", " Avg ", " return "]

@@ -44,9 +44,19 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
       shifts each chunk by the same norm along a random direction (g ~ N(0, I)), the control that
       tells a helpful or harmful gradient from a policy that any small shift hurts.  This is a
       diagnostic of the critic, not a method: FlowDPG's policy stays a pure ODE solve.
+  (e') with --steer and --refit N: the steering critic is a fresh value head instead, trained N
+      critic-only updates (train.update, Eqs. (vloss)-(qloss)) on D_off as the run built it
+      (SARM's rewards, the run's normaliser) and, at the run's --online-ratio, the D_on that its
+      online phase kept; --critic-set FIELD=VALUE changes a critic setting (REFIT_FIELDS: the
+      LayerNorm ensemble, dropout, action noise, tau, ...; online_ratio=0: D_off alone).  A
+      critic's settings are screened this way in minutes, without training an actor on them.
 """
 import argparse
+import dataclasses
+import os
 import sys
+import time
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -55,8 +65,17 @@ import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, draw_operator, run_demo
 from checkpoints import load_run
-from config import flowdpg_cfg
-from data import airpods_episode, chunk_episodes, env_spec, offline_demos, operator_mix
+from config import Config, flowdpg_cfg, method_list, sarm_rcfg, sub_config
+from data import (
+    airpods_episode,
+    chunk_episodes,
+    env_spec,
+    label_rewards,
+    offline_demos,
+    operator_mix,
+    sarm_extra_demos,
+    to_tensors,
+)
 from dit import sample_actions
 from flowdpg import (
     adaptive_shift,
@@ -66,6 +85,8 @@ from flowdpg import (
     update_direction_cosine,
 )
 from rollouts import evaluate, make_policy, rollout
+from sarm import SARMConfig, train_sarm
+from train import make_agent, mixed_batch, update
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")  # attempt counters labelled in (a)
 HELD_OUT_SEED0 = 1_000_000  # env seeds of the held-out demonstrations: D_off uses 0 .. n_demos - 1
@@ -206,6 +227,67 @@ def steer_table(cfg, norm, actor, head, cs, n, dims, random_dir=False):
     return out
 
 
+# the settings --critic-set may change: the value head's and its updates', and D_on's share
+REFIT_FIELDS = ("tau", "gamma", "rho", "critic_hidden", "critic_layers", "critic_layer_norm",
+                "critic_dropout", "critic_action_noise", "critic_ensemble", "lr_critic",
+                "weight_decay", "online_ratio")
+
+
+def parse_critic_sets(items):
+    """--critic-set FIELD=VALUE ... -> {field: value typed as the run's Config field}."""
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in REFIT_FIELDS:
+            raise ValueError(f"--critic-set {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{', '.join(REFIT_FIELDS)}")
+        kind = {f.name: f.type for f in dataclasses.fields(Config)}[name]
+        if kind is bool and text.lower() not in ("true", "false"):
+            raise ValueError(f"--critic-set {name}: expected true or false, got {text!r}")
+        out[name] = text.lower() == "true" if kind is bool else kind(text)
+    return out
+
+
+def refit_critic(run, cfg, norm, n_updates, sets, seed=0):
+    """(e') A fresh value head trained n_updates critic-only steps on the run's D_off (rebuilt as
+    train.py builds it: the demonstrations, SARM trained on the annotated ones, Eq. (chunkreward))
+    and, where online_ratio > 0, the D_on that its online phase kept, in train.py's mixed
+    batches; sets: the critic settings changed from the run's.  Returns the head in eval mode."""
+    cfg = SimpleNamespace(**{**vars(cfg), **sets, "device": "cpu"})
+    spec = env_spec(cfg)
+    demos = offline_demos(cfg)
+    chunks = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
+    annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))] + \
+        sarm_extra_demos(cfg)
+    sarm, _ = train_sarm(*(np.concatenate([e[key] for e in annotated])
+                           for key in ("obs", "stage", "progress")), len(spec["stage_names"]),
+                         sub_config(SARMConfig, cfg, steps="sarm_steps"), seed=cfg.seed,
+                         log=lambda *a, **k: None)
+    off = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm,
+                     "cpu")
+    on = None
+    if cfg.online_ratio > 0:
+        path = os.path.join(run, f"ckpt_{method_list(cfg.method)[-1]}_online.pt")
+        if not os.path.exists(path):
+            raise ValueError(f"{run}: no {os.path.basename(path)} to take D_on from; pass a run "
+                             f"with a finished online phase or --critic-set online_ratio=0")
+        on = torch.load(path, weights_only=True)["on_buf"]
+    torch.manual_seed(seed)
+    agent = make_agent(cfg, len(norm.obs_mean), len(norm.act_low), "flowdpg")
+    gen = torch.Generator().manual_seed(seed)
+    print(f"(e') refit: {n_updates} critic updates on D_off ({len(off['r'])} chunks)"
+          + (f" and D_on ({len(on['r'])} chunks) at online_ratio {cfg.online_ratio}" if on else "")
+          + (f", {', '.join(f'{k}={v}' for k, v in sets.items())}" if sets else ""), flush=True)
+    t0 = time.time()
+    for k in range(1, n_updates + 1):
+        m = update(agent, mixed_batch(off, on, cfg.batch_size, cfg.online_ratio, gen), cfg, k,
+                   diagnostics=False, actor=False)
+        if k % max(1, n_updates // 4) == 0:
+            print(f"    update {k}, {time.time() - t0:.0f} s: v_loss {m['critic/v_loss']:.4f} "
+                  f"q_loss {m['critic/q_loss']:.4f}", flush=True)
+    return agent.critic.eval()
+
+
 def auc(pos, neg):
     """P(pos > neg) + 0.5 P(tie), Mann-Whitney."""
     if len(pos) == 0 or len(neg) == 0:
@@ -235,7 +317,14 @@ def main(argv=None):
                    "--steer-actor's policy from this run (the same data and seed) instead")
     p.add_argument("--steer-random", action="store_true",
                    help="(e) shift along random directions (the control)")
+    p.add_argument("--refit", type=int, default=0, metavar="N",
+                   help="(e') steer with a fresh critic trained N updates on the run's data")
+    p.add_argument("--critic-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help=f"(e') with --refit: a critic setting ({', '.join(REFIT_FIELDS)})")
     args = p.parse_args(argv)
+    if (args.refit or args.critic_set) and (args.steer is None or args.refit < 1):
+        raise ValueError("--refit N (N >= 1) and --critic-set go with --steer")
+    sets = parse_critic_sets(args.critic_set)
     if args.steer is not None and (args.steer_episodes < 1
                                    or not all(np.isfinite(c) and c >= 0 for c in args.steer)):
         raise ValueError(f"--steer needs finite C >= 0 and --steer-episodes >= 1, got {args.steer} "
@@ -260,8 +349,11 @@ def main(argv=None):
                                  f"the actor's inputs")
         else:
             actor = ema
+        if args.refit:
+            head = refit_critic(args.run, cfg, norm, args.refit, sets, args.seed)
         print(f"(e) the {args.steer_actor or args.phase} policy of {src}, steered by the "
-              f"{args.phase} critic of {args.run}")
+              + (f"refit critic ({args.refit} updates)" if args.refit else
+                 f"{args.phase} critic of {args.run}"))
         steer_table(cfg, norm, actor, head, args.steer, args.steer_episodes, args.steer_dims,
                     args.steer_random)
         return 0

@@ -35,6 +35,7 @@ import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from checkpoints import load_run
+from config import method_list
 from data import chunk_episodes, env_spec, offline_demos
 from flowdpg import flow_terms, sq_norm
 from rollouts import make_policy, rollout
@@ -71,7 +72,7 @@ def far_shares(z, ok, z_max):
 def d_on_far_states(run, z_max):
     """--d-on: the far-out states of a finished online phase's D_on, by episode outcome."""
     cfg, norm = load_run(run, "flowdpg_offline")[:2]
-    path = os.path.join(run, f"ckpt_{cfg.method.split(',')[-1]}_online.pt")
+    path = os.path.join(run, f"ckpt_{method_list(cfg.method)[-1]}_online.pt")
     if not os.path.exists(path):
         raise ValueError(f"{run}: no {os.path.basename(path)} (no finished online phase)")
     buf = torch.load(path, weights_only=True)["on_buf"]
