@@ -293,15 +293,19 @@ PRESETS = {
                 critic_hidden=256, batch_size=128, alpha=0.25, lr_actor=1e-3, lr_critic=1e-3,
                 n_warmup=300, n_off=1500, n_on=1000, n_sync=500, rollout_every=50,
                 rollout_episodes=8, sarm_steps=1500),
-    # AirPods on a CPU, easy task: the toy's networks, 1 s chunks of which half is executed, the
-    # offline steps, EMA, x0 = 0 at deployment, alpha and lambda_max that let BC and FlowDPG learn
-    # it: docs/experiments.md
+    # AirPods on a CPU, easy task: the toy's networks, 1 s chunks of which half is executed, EMA,
+    # x0 = 0 at deployment, alpha and lambda_max that let BC and FlowDPG learn it; 36,000 offline
+    # steps (both methods still climb from 24,000 to 36,000); online, 200 episodes at half an
+    # update per chunk collected, in process so that a seed reproduces, L_BC and L_cons on D_off's
+    # rows and collection from x0 ~ N(0, 0.3^2 I), the online screen's best rule (Algorithm 1's is
+    # --online-bc-rows all --explore-sigma 1): docs/experiments.md
     "airpods": dict(threads=1, horizon=10, execute=5, ode_steps=8, dit_dim=64, dit_depth=2,
                     dit_heads=4, critic_hidden=256, batch_size=128, lr_actor=1e-3, lr_critic=1e-3,
-                    n_warmup=300, n_off=24_000, n_on=3000, n_sync=500, rollout_every=100,
-                    rollout_episodes=4, n_demos=100, eval_episodes=50, sarm_steps=1500,
-                    async_rollouts=True, task="easy", ema_decay=0.999, x0_zero=True, alpha=0.01,
-                    lambda_max=0.2),
+                    n_warmup=300, n_off=36_000, online_episodes=200, updates_per_chunk=0.5,
+                    online_bc_rows="d_off", explore_sigma=0.3, n_sync=500, rollout_every=100,
+                    rollout_episodes=4, n_demos=100, eval_episodes=100, eval_every=50,
+                    curve_episodes=20, sarm_steps=1500, task="easy", ema_decay=0.999, x0_zero=True,
+                    alpha=0.01, lambda_max=0.2),
 }
 # the comparison tables on the toy (tables.py): the toy's with T = 4, batch 64 and about half the
 # steps, so that the three tables over several seeds fit a two-core CPU (the cost:

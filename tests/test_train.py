@@ -528,7 +528,7 @@ def test_stage_time_progress_labels():
 def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4",
-                      "--rollout-every", "4", "--rollout-episodes", "1", "--eval-episodes", "1",
+                      "--online-episodes", "0", "--eval-every", "0", "--rollout-every", "4", "--rollout-episodes", "1", "--eval-episodes", "1",
                       "--sarm-steps", "10", "--log-every", "2", "--ckpt-every", "4",
                       "--batch-size", "8", "--disturbance-trials", "2", "--execute", "5",
                       "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")])
@@ -799,7 +799,8 @@ def test_airpods_kill_in_offline_and_online_phase_and_resume(tmp_path):
     over."""
     run = str(tmp_path / "run")
     args = [sys.executable, "train.py", "--env", "airpods", "--method", "flowdpg", "--n-demos", "3",
-            "--n-off", "300", "--n-on", "200", "--n-sync", "50", "--rollout-episodes", "1",
+            "--n-off", "300", "--n-on", "200", "--online-episodes", "0", "--eval-every", "0",
+            "--async-rollouts", "--n-sync", "50", "--rollout-episodes", "1",
             "--eval-episodes", "1", "--sarm-steps", "10", "--log-every", "10", "--ckpt-every", "20",
             "--batch-size", "8", "--horizon", "4", "--execute", "2", "--disturbance-trials", "0",
             "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")]
@@ -1040,8 +1041,8 @@ def test_print_config_shows_the_preset_s_settings_and_writes_nothing(tmp_path, c
     monkeypatch.chdir(tmp_path)
     assert train.main(["--env", "airpods", "--n-on", "7", "--print-config"]) is None
     lines = capsys.readouterr().out.splitlines()
-    assert {"--horizon 10", "--n-off 24000", "--n-on 7", "--task easy",
-            "--dit-dim 64"} <= set(lines), lines
+    assert {"--horizon 10", "--n-off 36000", "--n-on 7", "--task easy", "--online-episodes 200",
+            "--online-bc-rows d_off", "--dit-dim 64"} <= set(lines), lines
     assert len(lines) == len(dataclasses.fields(train.Config)) and not os.listdir(tmp_path)
 
 
