@@ -27,7 +27,7 @@ def test_readme_tables_are_the_committed_results():
     """Each README block between <!-- results:NAME --> markers is results/NAME.json rendered, so a
     number typed by hand fails; and the README quotes a table for each environment."""
     blocks = results.readme_blocks(open(os.path.join(ROOT, "README.md")).read())
-    assert {"toy_main", "airpods_main", "reproduces"} <= set(blocks), sorted(blocks)
+    assert {"toy_main", "airpods_online", "reproduces"} <= set(blocks), sorted(blocks)
     for name, body in blocks.items():
         assert body == results.render_block(name), (
             f"README block {name} differs from results/{name}.json")
@@ -167,6 +167,20 @@ def test_results_record_the_full_commit_and_refuse_an_unknown_one():
     assert results.full_commit(head[:7]) == head
     with pytest.raises(SystemExit, match="not a commit"):
         results.full_commit("0" * 12)
+
+
+def test_a_results_file_may_show_the_readme_some_of_its_tables():
+    """results.brief: the tables whose captions start with the named beginnings, caption and all,
+    in the text's order; a beginning that names no table is an error, not an empty block."""
+    text = ("mean over seeds\n\n| a |\n|---|\n\nOverall per seed\n\n| b |\n|---|\n\n"
+            "Paired difference from X\n\n| c |\n|---|")
+    assert results.brief(text, ["Paired", "Overall"]) == \
+        "Overall per seed\n\n| b |\n|---|\n\nPaired difference from X\n\n| c |\n|---|"
+    res = {"title": "T", "text": text, "command": "python x", "commit": "0" * 40, "cpu": "c",
+           "date": "d", "readme_sections": ["Overall"]}
+    assert "| a |" in results.render(res) and "| a |" not in results.render(res, readme=True)
+    with pytest.raises(ValueError, match="1 tables"):
+        results.brief(text, ["Overall", "Recovery"])
 
 
 FOREIGN_FLAGS = {"--help",                               # argparse's own

@@ -528,7 +528,8 @@ def test_stage_time_progress_labels():
 def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     run = str(tmp_path / "run")
     res = train.main(["--env", "airpods", "--n-demos", "3", "--n-off", "6", "--n-on", "4",
-                      "--online-episodes", "0", "--eval-every", "0", "--rollout-every", "4", "--rollout-episodes", "1", "--eval-episodes", "1",
+                      "--online-episodes", "0", "--eval-every", "0", "--rollout-every", "4",
+                      "--rollout-episodes", "1", "--eval-episodes", "1",
                       "--sarm-steps", "10", "--log-every", "2", "--ckpt-every", "4",
                       "--batch-size", "8", "--disturbance-trials", "2", "--execute", "5",
                       "--max-steps", "40", "--run-dir", run, "--data-dir", str(tmp_path / "data")])

@@ -53,19 +53,35 @@ def load(name):
         return json.load(f)
 
 
-def render(res):
+def brief(text, sections):
+    """The tables of a printed summary whose caption starts with one of sections, each with its
+    caption, in their order (a summary is caption, blank line, table, blank line, ...)."""
+    parts = text.strip().split("\n\n")
+    keep = [f"{cap}\n\n{table}" for cap, table in zip(parts, parts[1:])
+            if cap.startswith(tuple(sections)) and table.startswith("|")]
+    if len(keep) != len(sections):
+        raise ValueError(f"results: {len(keep)} tables in the text start with one of {sections}")
+    return "\n\n".join(keep)
+
+
+def render(res, readme=False):
     """A result as the README and docs/results.md show it: its title, the table as the pipeline
-    printed it, and one provenance line."""
+    printed it, and one provenance line.  readme: only the tables whose captions start with one
+    of res["readme_sections"], where the file names them (a long seeds summary)."""
     wall = f", {res['wall_s'] / 60:.0f} min wall" if res.get("wall_s") else ""
-    return (f"**{res['title']}**\n\n{res['text'].strip()}\n\n"
+    text = res["text"].strip()
+    if readme and res.get("readme_sections"):
+        text = brief(text, res["readme_sections"])
+    return (f"**{res['title']}**\n\n{text}\n\n"
             f"Printed by `{res['command']}` at commit {res['commit'][:7]}, {res['cpu']}, "
             f"{res['date']}{wall}." + (f" {res['note']}" if res.get("note") else "") + "\n")
 
 
-def record(name, stem, command, title, wall_s=None, commit=None, note=None, code=False):
+def record(name, stem, command, title, wall_s=None, commit=None, note=None, code=False,
+           readme_sections=()):
     """results/<name>.json from a table the pipeline wrote: <stem>.md (its text) and, where there is
     one, <stem>.json (its numbers).  code: the text is a program's printout, shown as a code
-    block."""
+    block.  readme_sections: the captions' beginnings of the tables the README shows (brief)."""
     if not os.path.exists(stem + ".md"):
         raise SystemExit(f"results: {stem}.md not found: pass a finished table's path "
                          f"without its ending")
@@ -74,11 +90,18 @@ def record(name, stem, command, title, wall_s=None, commit=None, note=None, code
            "cpu": cpu_model(), "date": datetime.date.today().isoformat(), "wall_s": wall_s,
            "note": note, "text": f"```\n{text}\n```" if code else text,
            "data": json.load(open(stem + ".json")) if os.path.exists(stem + ".json") else None}
+    if readme_sections:
+        brief(res["text"], readme_sections)     # each names one table of the text
+        res["readme_sections"] = list(readme_sections)
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, f"{name}.json"), "w") as f:
         json.dump(res, f, indent=1)
         f.write("\n")
     return res
+
+
+CONTROL = "FlowDPG (+online), D_off only"           # airpods_online's control row: online_ratio 0
+ALG1 = "FlowDPG (+online), Algorithm 1's rule"      # its --online-bc-rows all, --explore-sigma 1
 
 
 def overall(res, row):
@@ -88,12 +111,22 @@ def overall(res, row):
     return 100 * sum(r[row]["success"] for r in runs) / len(runs)
 
 
+def paired(res, row, base):
+    """row's mean paired difference in Overall from base over a result's seeds, with its 95 %
+    bootstrap interval (reports.paired_interval): "+2.0 [-4, +9]"."""
+    from reports import paired_interval
+    d = [100 * (r[row]["success"] - r[base]["success"]) for r in res["data"]["results"]]
+    lo, hi = paired_interval(d)
+    return f"{sum(d) / len(d):+.1f} [{lo:+.0f}, {hi:+.0f}]"
+
+
 def reproduces():
     """The README's "what reproduces here" table, from the result files: each of the paper's claims
     beside what this code measured and the file it comes from."""
-    toy, air, q2, tab = (load(n) for n in ("toy_main", "airpods_main", "airpods_q2",
+    toy, air, q2, tab = (load(n) for n in ("toy_main", "airpods_online", "airpods_q2",
                                            "toy_table_main"))
-    n_toy, fd = len(toy["data"]["seeds"]), "FlowDPG (offline)"
+    n_toy, fd, on = len(toy["data"]["seeds"]), "FlowDPG (offline)", "FlowDPG (+online)"
+    n_air = f"{len(air['data']['seeds'])} seeds"
     bench = load("bench_updates")["text"]
     bptt = dict(re.findall(r"T = (\d+): BPTT-DPG / FlowDPG actor update: time x([0-9.]+)", bench))
     baselines = [r for r in tab["data"]["results"][0]
@@ -103,15 +136,17 @@ def reproduces():
              for f in q2["data"].values()]
     rows = [("FlowDPG (offline) above BC (Table 1)", "64 → 88 %",
              f"toy, {n_toy} seeds: {overall(toy, 'BC'):.1f} → {overall(toy, fd):.1f} %; "
-             f"AirPods, seed 0: {overall(air, 'BC'):.0f} → {overall(air, fd):.0f} %",
-             "toy_main, airpods_main"),
+             f"AirPods, {n_air}: {overall(air, 'BC'):.1f} → {overall(air, fd):.1f} % "
+             f"(paired {paired(air, fd, 'BC')})", "toy_main, airpods_online"),
             ("the online phase adds (Table 1)", "88 → 92 %",
-             f"toy: {overall(toy, fd):.1f} → {overall(toy, 'FlowDPG (+online)'):.1f} %; "
-             f"AirPods, seed 0: {overall(air, fd):.0f} → {overall(air, 'FlowDPG (+online)'):.0f} %",
-             "toy_main, airpods_main"),
+             f"toy: {overall(toy, fd):.1f} → {overall(toy, on):.1f} %; AirPods, {n_air}: "
+             f"{overall(air, fd):.1f} → {overall(air, on):.1f} % (paired {paired(air, on, fd)}; "
+             f"− the same updates on D_off alone {paired(air, on, CONTROL)}); Algorithm 1's "
+             f"rule: {overall(air, ALG1):.1f} % ({paired(air, ALG1, fd)})",
+             "toy_main, airpods_online"),
             ("online RL recovers from disturbances (Table 2)", "+6 to +18 points per family",
-             "AirPods, seed 0: " + " / ".join(f"{d:+.0f}" for d in delta) + " points",
-             "airpods_q2"),
+             "AirPods, seed 0: " + " / ".join(f"{d:+.0f}" for d in delta)
+             + " points", "airpods_q2"),
             ("FlowDPG above the seven baselines (Table 1)", "7 of 7",
              f"toy table, {len(tab['data']['seeds'])} seeds: {len(below)} of {len(baselines)} "
              f"below FlowDPG (offline) on the mean", "toy_table_main"),
@@ -125,7 +160,7 @@ def reproduces():
 
 
 def render_block(name):
-    return reproduces() if name == "reproduces" else render(load(name))
+    return reproduces() if name == "reproduces" else render(load(name), readme=True)
 
 
 def readme_blocks(text):
@@ -173,12 +208,15 @@ def main(argv=None):
     rec.add_argument("--note", default=None, help="one sentence on how it ran (load, machine)")
     rec.add_argument("--code", action="store_true",
                      help="the text is a printout: show it as a code block")
+    rec.add_argument("--readme-section", action="append", default=[], metavar="CAPTION",
+                     help="the README shows only the tables whose captions start so "
+                     "(repeatable; default: all of the text)")
     args = p.parse_args(argv)
     if args.what == "record":
         if not re.fullmatch(r"[a-z0-9_]+", args.name):
             p.error(f"NAME must be lowercase letters, digits and _, got {args.name!r}")
         record(args.name, args.stem, args.command, args.title, args.wall_s, args.commit, args.note,
-               args.code)
+               args.code, args.readme_section)
     write_all()
 
 
