@@ -20,7 +20,7 @@ import torch
 
 from baselines import METHODS as BASELINES
 from baselines import load_modules_state, modules_state_dict
-from config import RESUME_MAY_CHANGE, Config, iql_cfg
+from config import RESUME_MAY_CHANGE, Config, iql_cfg, method_list
 from data import Normalizer
 from dit import DiTConfig, VelocityField
 from iql import ValueHead
@@ -202,3 +202,12 @@ def load_run(run, phase):
         raw = VelocityField(actor.cfg)
         raw.load_state_dict(safe_load(ck, "checkpoint")["actor"])
     return cfg, norm, actor.eval(), raw, critic.eval()
+
+
+def load_d_on(run, cfg):
+    """The D_on buffer (data.py's layout) that a finished run's online phase kept in
+    ckpt_<method>_online.pt (its last method's), for the diagnostics in tools/."""
+    path = os.path.join(run, f"ckpt_{method_list(cfg.method)[-1]}_online.pt")
+    if not os.path.exists(path):
+        raise ValueError(f"{run}: no {os.path.basename(path)} (no finished online phase)")
+    return safe_load(path, "checkpoint")["on_buf"]

@@ -501,12 +501,12 @@ def summarize_runs(seed_groups, out_dir, paired_from=(), rename=()):
         per_seed.append(merged)
         seeds.append(seed)
     (env, task, obs, n_eval), _ = env_of
-    names = list(per_seed[0])
+    rows = list(per_seed[0])
     new = dict(rename)
     for old, name in new.items():
-        if old not in names:
-            raise ValueError(f"--rename {old!r}: no such row; the rows are {names}")
-        if (name in names and name not in new) or list(new.values()).count(name) > 1:
+        if old not in rows:
+            raise ValueError(f"--rename {old!r}: no such row; the rows are {rows}")
+        if (name in rows and name not in new) or list(new.values()).count(name) > 1:
             raise ValueError(f"--rename {old!r} {name!r}: a row is already named {name!r}")
     per_seed = [{new.get(k, k): r for k, r in merged.items()} for merged in per_seed]
     curves = {sd: {new.get(k, k): pts for k, pts in rows.items()} for sd, rows in curves.items()}

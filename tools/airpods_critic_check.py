@@ -53,7 +53,6 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
 """
 import argparse
 import dataclasses
-import os
 import sys
 import time
 from types import SimpleNamespace
@@ -64,8 +63,8 @@ import torch
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, draw_operator, run_demo
-from checkpoints import load_run
-from config import Config, flowdpg_cfg, method_list, sarm_rcfg, sub_config
+from checkpoints import load_d_on, load_run
+from config import Config, flowdpg_cfg, sarm_rcfg, sub_config
 from data import (
     airpods_episode,
     chunk_episodes,
@@ -265,13 +264,7 @@ def refit_critic(run, cfg, norm, n_updates, sets, seed=0):
                          log=lambda *a, **k: None)
     off = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm,
                      "cpu")
-    on = None
-    if cfg.online_ratio > 0:
-        path = os.path.join(run, f"ckpt_{method_list(cfg.method)[-1]}_online.pt")
-        if not os.path.exists(path):
-            raise ValueError(f"{run}: no {os.path.basename(path)} to take D_on from; pass a run "
-                             f"with a finished online phase or --critic-set online_ratio=0")
-        on = torch.load(path, weights_only=True)["on_buf"]
+    on = load_d_on(run, cfg) if cfg.online_ratio > 0 else None   # online_ratio=0: D_off alone
     torch.manual_seed(seed)
     agent = make_agent(cfg, len(norm.obs_mean), len(norm.act_low), "flowdpg")
     gen = torch.Generator().manual_seed(seed)

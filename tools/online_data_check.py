@@ -26,7 +26,6 @@ run's own setting.
 """
 import argparse
 import dataclasses
-import os
 import sys
 from types import SimpleNamespace
 
@@ -34,8 +33,7 @@ import numpy as np
 import torch
 
 import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from checkpoints import load_run
-from config import method_list
+from checkpoints import load_d_on, load_run
 from data import chunk_episodes, env_spec, offline_demos
 from flowdpg import flow_terms, sq_norm
 from rollouts import make_policy, rollout
@@ -72,10 +70,7 @@ def far_shares(z, ok, z_max):
 def d_on_far_states(run, z_max):
     """--d-on: the far-out states of a finished online phase's D_on, by episode outcome."""
     cfg, norm = load_run(run, "flowdpg_offline")[:2]
-    path = os.path.join(run, f"ckpt_{method_list(cfg.method)[-1]}_online.pt")
-    if not os.path.exists(path):
-        raise ValueError(f"{run}: no {os.path.basename(path)} (no finished online phase)")
-    buf = torch.load(path, weights_only=True)["on_buf"]
+    buf = load_d_on(run, cfg)
     z, ok = buf["s"].abs().numpy(), buf["ep_success"].numpy() > 0.5
     names = [f"{k}[{i - a}]" for k, (a, b) in airpods_env.OBS_LAYOUT.items() for i in range(a, b)]
     note = f" (z-scores clipped at {norm.clip:g})" if norm.clip > 0 else ""

@@ -145,8 +145,8 @@ def reproduces():
              f"rule: {overall(air, ALG1):.1f} % ({paired(air, ALG1, fd)})",
              "toy_main, airpods_online"),
             ("online RL recovers from disturbances (Table 2)", "+6 to +18 points per family",
-             "AirPods, seed 0: " + " / ".join(f"{d:+.0f}" for d in delta)
-             + " points", "airpods_q2"),
+             "AirPods, seed 0: " + " / ".join(f"{d:+.0f}" for d in delta) + " points",
+             "airpods_q2"),
             ("FlowDPG above the seven baselines (Table 1)", "7 of 7",
              f"toy table, {len(tab['data']['seeds'])} seeds: {len(below)} of {len(baselines)} "
              f"below FlowDPG (offline) on the mean", "toy_table_main"),
