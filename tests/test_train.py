@@ -989,6 +989,41 @@ def test_branch_online_reruns_the_online_phase_alone_from_the_offline_checkpoint
     assert not os.path.exists(tmp_path / "bad")
 
 
+@pytest.mark.slow
+def test_branch_online_takes_the_clip_and_a_refit_critic_as_their_whole_runs(tmp_path):
+    """tools.branch_online --set obs_clip=C, C just above D_off's largest |z|: the offline phases
+    train on the same inputs, so the branch equals the whole run with --obs-clip C row for row, its
+    offline policy evaluated and saved again under the clip; a clip that cuts D_off is refused
+    before anything is written.  --refit-critic N with critic settings: the online phase starts
+    from a fresh critic of those settings (here four LayerNorm critics) and the offline row stays
+    the source's; critic settings without --refit-critic are refused."""
+    from tools import branch_online
+    src, clip, whole, refit = (str(tmp_path / n) for n in ("src", "clip", "whole", "refit"))
+    one = TINY + ["--method", "flowdpg"]
+    results = train.main(one + ["--run-dir", src])
+    top = branch_online.d_off_max_z(train.parse_args(one)[0])
+    assert top > 1.0
+    with pytest.raises(ValueError, match="clips D_off"):
+        branch_online.main([src, str(tmp_path / "cut"), "--set", f"obs_clip={0.9 * top}"])
+    assert not os.path.exists(tmp_path / "cut")
+    c = f"{top * 1.0001:.6f}"
+    branched = branch_online.main([src, clip, "--set", f"obs_clip={c}"])
+    assert branched == train.main(one + ["--run-dir", whole, "--obs-clip", c])
+    saved = torch.load(os.path.join(clip, "policy_flowdpg_offline.pt"), weights_only=True)
+    assert saved["config"]["obs_clip"] == float(c) and saved["normalizer"]["clip"] == float(c)
+    with pytest.raises(ValueError, match="--refit-critic N the critic's"):
+        branch_online.main([src, str(tmp_path / "bad"), "--set", "critic_ensemble=4"])
+    fresh = branch_online.main([src, refit, "--refit-critic", "5", "--set", "critic_ensemble=4",
+                                "--set", "critic_layer_norm=true"])
+    assert fresh["FlowDPG (offline)"] == results["FlowDPG (offline)"]
+    head = torch.load(os.path.join(refit, "ckpt_flowdpg_online.pt"), weights_only=True)["head"]
+    want = train.make_agent(train.parse_args(one + ["--critic-ensemble", "4",
+                                                    "--critic-layer-norm"])[0], 5, 2, "flowdpg")
+    assert {k: v.shape for k, v in head.items()} == {
+        k: v.shape for k, v in want.critic.state_dict().items()}
+    assert json.load(open(os.path.join(refit, "config.json")))["critic_ensemble"] == 4
+
+
 def test_extend_offline_equals_the_longer_run_from_the_start(tmp_path):
     """tools.extend_offline: a run trained to N_off 20 and extended to 30 has the offline policies,
     weights and evaluations of a run trained to 30 from the start; a smaller N_off is refused before

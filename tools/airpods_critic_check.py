@@ -251,7 +251,9 @@ def refit_critic(run, cfg, norm, n_updates, sets, seed=0):
     """(e') A fresh value head trained n_updates critic-only steps on the run's D_off (rebuilt as
     train.py builds it: the demonstrations, SARM trained on the annotated ones, Eq. (chunkreward))
     and, where online_ratio > 0, the D_on that its online phase kept, in train.py's mixed
-    batches; sets: the critic settings changed from the run's.  Returns the head in eval mode."""
+    batches; sets: the critic settings changed from the run's.  Returns the agent, whose critic and
+    critic optimiser hold the refit (tools.branch_online --refit-critic starts an online phase
+    from them)."""
     cfg = SimpleNamespace(**{**vars(cfg), **sets, "device": "cpu"})
     spec = env_spec(cfg)
     demos = offline_demos(cfg)
@@ -278,7 +280,7 @@ def refit_critic(run, cfg, norm, n_updates, sets, seed=0):
         if k % max(1, n_updates // 4) == 0:
             print(f"    update {k}, {time.time() - t0:.0f} s: v_loss {m['critic/v_loss']:.4f} "
                   f"q_loss {m['critic/q_loss']:.4f}", flush=True)
-    return agent.critic.eval()
+    return agent
 
 
 def auc(pos, neg):
@@ -343,7 +345,7 @@ def main(argv=None):
         else:
             actor = ema
         if args.refit:
-            head = refit_critic(args.run, cfg, norm, args.refit, sets, args.seed)
+            head = refit_critic(args.run, cfg, norm, args.refit, sets, args.seed).critic.eval()
         print(f"(e) the {args.steer_actor or args.phase} policy of {src}, steered by the "
               + (f"refit critic ({args.refit} updates)" if args.refit else
                  f"{args.phase} critic of {args.run}"))
