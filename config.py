@@ -181,6 +181,10 @@ class Config:
     ema_decay: float = setting(0.0, "EMA of the actor's weights (0: off); the EMA copy is "
                                "evaluated and deployed", "[0, 1)")
     online_lr_scale: float = setting(1.0, "online phase: both learning rates times this", "> 0")
+    online_alpha_scale: float = setting(
+        1.0, "online phase: alpha times this (0: no critic shift online, so the actor imitates its "
+        "L_BC rows alone; with --online-bc-rows d_off+success, success-filtered BC, a critic-free "
+        "reference; not in the paper)", ">= 0")
     online_ratio: float = setting(0.5, "online phase: share of each mini-batch drawn from D_on "
                                   "(the paper's 1:1)", "[0, 1]")
     online_bc_rows: str = setting(
@@ -344,6 +348,13 @@ def baseline_cfg(cfg):
     return BaselineConfig(mu_cons=cfg.mu_cons if cfg.use_cons else 0.0,
                           dsrl_noise_scale=cfg.dsrl_noise_scale, pld_scale=cfg.pld_scale,
                           rlt_beta=cfg.rlt_beta)
+
+
+# the value head's settings: train.refit_critic trains a fresh critic of other settings, screened by
+# tools.airpods_critic_check --refit or started online by tools.branch_online --refit-critic
+CRITIC_FIELDS = ("tau", "gamma", "rho", "critic_hidden", "critic_layers", "critic_layer_norm",
+                 "critic_dropout", "critic_action_noise", "critic_ensemble", "lr_critic",
+                 "weight_decay")
 
 
 def method_list(method):

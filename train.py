@@ -237,6 +237,8 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
     online = phase.online
     if online:
         start_workers(phase, agent, cfg, norm)
+    # the learner's settings: online, Eq. (adaptive)'s alpha times --online-alpha-scale
+    ucfg = dataclasses.replace(cfg, alpha=cfg.alpha * cfg.online_alpha_scale) if online else cfg
     # Algorithm 1's "backbone frozen" online (--freeze-state-embed-online)
     for prm in agent.actor.s_embed.parameters():
         prm.requires_grad_(not (online and cfg.freeze_state_embed_online))
@@ -273,12 +275,12 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             agent.actor.train()
             log_step = k % cfg.log_every == 0 or k == phase.n_steps
             try:                                    # online, lambda goes on at N_off + k
-                metrics = update(agent, batch, cfg, k + (cfg.n_off if online else 0),
+                metrics = update(agent, batch, ucfg, k + (cfg.n_off if online else 0),
                                  diagnostics=log_step,
                                  actor=not (online and k <= cfg.critic_warmup_on))
                 for _ in range(cfg.critic_steps_on - 1 if online else 0):   # --critic-steps-on
                     update(agent, mixed_batch(off_buf, phase.on_buf, rank_batch, cfg.online_ratio,
-                                              phase.gen), cfg, k + cfg.n_off, diagnostics=False,
+                                              phase.gen), ucfg, k + cfg.n_off, diagnostics=False,
                            actor=False)
             except FloatingPointError as e:
                 raise FloatingPointError(f"{e} at {name} step {k}/{phase.n_steps or '?'}; stopping "
@@ -317,6 +319,42 @@ def train_phase(agent, name, cfg, n_steps, off_buf, run, logger, spec=None, norm
             w.stop()
         agent.actor_fwd = agent.critic_fwd = None
     return agent, False
+
+
+def refit_critic(cfg, norm, n_updates, d_on=None, seed=0):
+    """A fresh value head of cfg's critic settings, trained n_updates critic-only steps (update,
+    Eqs. (vloss)-(qloss)) on D_off rebuilt as run_one builds it (the demonstrations, SARM trained on
+    the annotated ones, Eq. (chunkreward)) and, given d_on, on mixed batches at cfg.online_ratio.
+    IQL's critic never reads the actor, so with n_updates = N_off it is the critic that a run of
+    these settings trains, up to its batch stream.  Returns the agent, whose critic and critic
+    optimiser hold it (tools.airpods_critic_check --refit steers with it; tools.branch_online
+    --refit-critic starts an online phase from it)."""
+    spec = env_spec(cfg)
+    demos = offline_demos(cfg)
+    chunks = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
+    annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))] + \
+        sarm_extra_demos(cfg)
+    sarm, _ = train_sarm(*(np.concatenate([e[key] for e in annotated])
+                           for key in ("obs", "stage", "progress")), len(spec["stage_names"]),
+                         sub_config(SARMConfig, cfg, steps="sarm_steps"), seed=cfg.seed,
+                         log=lambda *a, **k: None)
+    off = to_tensors(chunks, label_rewards(chunks, sarm.to("cpu"), sarm_rcfg(cfg),
+                                           cfg.oracle_reward), norm, cfg.device)
+    torch.manual_seed(seed)
+    agent = make_agent(cfg, len(norm.obs_mean), len(norm.act_low), "flowdpg")
+    gen = torch.Generator().manual_seed(seed)
+    print(f"[refit] {n_updates} critic updates on D_off ({len(off['r'])} chunks)"
+          + (f" and D_on ({len(d_on['r'])} chunks) at online_ratio {cfg.online_ratio}"
+             if d_on else "") + f": {cfg.critic_ensemble} critics"
+          + (", LayerNorm" if cfg.critic_layer_norm else ""), flush=True)
+    t0 = time.time()
+    for k in range(1, n_updates + 1):
+        m = update(agent, mixed_batch(off, d_on, cfg.batch_size, cfg.online_ratio, gen), cfg, k,
+                   diagnostics=False, actor=False)
+        if k % max(1, n_updates // 4) == 0:
+            print(f"    update {k}, {time.time() - t0:.0f} s: v_loss {m['critic/v_loss']:.4f} "
+                  f"q_loss {m['critic/q_loss']:.4f}", flush=True)
+    return agent
 
 
 # ============================================================================ the whole run

@@ -3,6 +3,7 @@ which would share a bug): the N_sync sync of the deployed policy, lambda carryin
 the online critic warm-up, a NaN loss, Ctrl-C with the rollout worker, and a rollout worker that
 keeps dying."""
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -107,6 +108,23 @@ def test_critic_warmup_on_updates_the_critics_alone_first(tmp_path, online_steps
     assert [r["step"] for r in rows] == list(range(1, 11))
     assert ([("actor/loss" in r, "critic/q_loss" in r) for r in rows]
             == [(False, True)] * 4 + [(True, True)] * 6)
+
+
+def test_online_alpha_scale_scales_the_shift_online_only(tmp_path, monkeypatch):
+    """--online-alpha-scale 0.5 with --alpha 0.3: every offline learner update sees alpha 0.3 and
+    every online one 0.15 (Eq. (adaptive)'s shift, online only); the run's config keeps 0.3."""
+    real, alphas = train.update, []
+
+    def recorded(agent, batch, cfg, k, diagnostics=True, actor=True):
+        alphas.append(cfg.alpha)
+        return real(agent, batch, cfg, k, diagnostics, actor)
+    monkeypatch.setattr(train, "update", recorded)
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "flowdpg", "--alpha", "0.3", "--online-alpha-scale", "0.5",
+                       "--run-dir", run])
+    assert alphas == [0.3] * 20 + [pytest.approx(0.15)] * 10
+    saved = json.load(open(os.path.join(run, "config.json")))
+    assert (saved["alpha"], saved["online_alpha_scale"]) == (0.3, 0.5)
 
 
 @pytest.mark.slow

@@ -551,10 +551,10 @@ def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     sets = acc.parse_critic_sets(["critic_layer_norm=true", "critic_ensemble=3", "tau=0.9"])
     assert sets == {"critic_layer_norm": True, "critic_ensemble": 3, "tau": 0.9}
     seen = []
-    spy = lambda off, on, *a: seen.append((len(off["r"]), on and len(on["r"]))) or \
-        train.mixed_batch(off, on, *a)
-    monkeypatch.setattr(acc, "mixed_batch", spy)
-    head = acc.refit_critic(run, cfg, norm, 3, sets)
+    real = train.mixed_batch
+    spy = lambda off, on, *a: seen.append((len(off["r"]), on and len(on["r"]))) or real(off, on, *a)
+    monkeypatch.setattr(train, "mixed_batch", spy)
+    head = acc.refit_head(run, cfg, norm, 3, sets)
     n_on = len(torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"),
                           weights_only=True)["on_buf"]["r"])
     n_off = len(data.chunk_episodes(data.offline_demos(cfg), cfg.horizon,
@@ -563,7 +563,7 @@ def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     assert len(head.q_nets()) == 3 and any(isinstance(m, torch.nn.LayerNorm) for m in head.q1)
     assert not any(isinstance(m, torch.nn.LayerNorm) for m in saved.q1)
     seen.clear()
-    acc.refit_critic(run, cfg, norm, 2, {"online_ratio": 0.0})
+    acc.refit_head(run, cfg, norm, 2, {"online_ratio": 0.0})
     assert seen == [(n_off, None)] * 2
     for bad in (["alpha=0.1"], ["critic_layer_norm=yes"], ["tau"]):
         with pytest.raises(ValueError, match="--critic-set"):

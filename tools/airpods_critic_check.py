@@ -54,7 +54,6 @@ actor of ckpt_<phase>.pt where it is kept, and the normaliser, it prints:
 import argparse
 import dataclasses
 import sys
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -64,16 +63,13 @@ import airpods_env  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, draw_operator, run_demo
 from checkpoints import load_d_on, load_run
-from config import Config, flowdpg_cfg, sarm_rcfg, sub_config
+from config import CRITIC_FIELDS, Config, flowdpg_cfg
 from data import (
     airpods_episode,
     chunk_episodes,
     env_spec,
-    label_rewards,
     offline_demos,
     operator_mix,
-    sarm_extra_demos,
-    to_tensors,
 )
 from dit import sample_actions
 from flowdpg import (
@@ -84,8 +80,7 @@ from flowdpg import (
     update_direction_cosine,
 )
 from rollouts import evaluate, make_policy, rollout
-from sarm import SARMConfig, train_sarm
-from train import make_agent, mixed_batch, update
+from train import refit_critic
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")  # attempt counters labelled in (a)
 HELD_OUT_SEED0 = 1_000_000  # env seeds of the held-out demonstrations: D_off uses 0 .. n_demos - 1
@@ -227,9 +222,7 @@ def steer_table(cfg, norm, actor, head, cs, n, dims, random_dir=False):
 
 
 # the settings --critic-set may change: the value head's and its updates', and D_on's share
-REFIT_FIELDS = ("tau", "gamma", "rho", "critic_hidden", "critic_layers", "critic_layer_norm",
-                "critic_dropout", "critic_action_noise", "critic_ensemble", "lr_critic",
-                "weight_decay", "online_ratio")
+REFIT_FIELDS = CRITIC_FIELDS + ("online_ratio",)
 
 
 def parse_critic_sets(items):
@@ -247,40 +240,12 @@ def parse_critic_sets(items):
     return out
 
 
-def refit_critic(run, cfg, norm, n_updates, sets, seed=0):
-    """(e') A fresh value head trained n_updates critic-only steps on the run's D_off (rebuilt as
-    train.py builds it: the demonstrations, SARM trained on the annotated ones, Eq. (chunkreward))
-    and, where online_ratio > 0, the D_on that its online phase kept, in train.py's mixed
-    batches; sets: the critic settings changed from the run's.  Returns the agent, whose critic and
-    critic optimiser hold the refit (tools.branch_online --refit-critic starts an online phase
-    from them)."""
+def refit_head(run, cfg, norm, n_updates, sets, seed=0):
+    """(e') train.refit_critic under the run's config with sets changed, on D_off and, where
+    online_ratio > 0, the D_on that the run's online phase kept; the head in eval mode."""
     cfg = SimpleNamespace(**{**vars(cfg), **sets, "device": "cpu"})
-    spec = env_spec(cfg)
-    demos = offline_demos(cfg)
-    chunks = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
-    annotated = demos[:max(1, int(SARMConfig.annotated_fraction * len(demos)))] + \
-        sarm_extra_demos(cfg)
-    sarm, _ = train_sarm(*(np.concatenate([e[key] for e in annotated])
-                           for key in ("obs", "stage", "progress")), len(spec["stage_names"]),
-                         sub_config(SARMConfig, cfg, steps="sarm_steps"), seed=cfg.seed,
-                         log=lambda *a, **k: None)
-    off = to_tensors(chunks, label_rewards(chunks, sarm, sarm_rcfg(cfg), cfg.oracle_reward), norm,
-                     "cpu")
     on = load_d_on(run, cfg) if cfg.online_ratio > 0 else None   # online_ratio=0: D_off alone
-    torch.manual_seed(seed)
-    agent = make_agent(cfg, len(norm.obs_mean), len(norm.act_low), "flowdpg")
-    gen = torch.Generator().manual_seed(seed)
-    print(f"(e') refit: {n_updates} critic updates on D_off ({len(off['r'])} chunks)"
-          + (f" and D_on ({len(on['r'])} chunks) at online_ratio {cfg.online_ratio}" if on else "")
-          + (f", {', '.join(f'{k}={v}' for k, v in sets.items())}" if sets else ""), flush=True)
-    t0 = time.time()
-    for k in range(1, n_updates + 1):
-        m = update(agent, mixed_batch(off, on, cfg.batch_size, cfg.online_ratio, gen), cfg, k,
-                   diagnostics=False, actor=False)
-        if k % max(1, n_updates // 4) == 0:
-            print(f"    update {k}, {time.time() - t0:.0f} s: v_loss {m['critic/v_loss']:.4f} "
-                  f"q_loss {m['critic/q_loss']:.4f}", flush=True)
-    return agent
+    return refit_critic(cfg, norm, n_updates, on, seed).critic.eval()
 
 
 def auc(pos, neg):
@@ -345,7 +310,7 @@ def main(argv=None):
         else:
             actor = ema
         if args.refit:
-            head = refit_critic(args.run, cfg, norm, args.refit, sets, args.seed).critic.eval()
+            head = refit_head(args.run, cfg, norm, args.refit, sets, args.seed)
         print(f"(e) the {args.steer_actor or args.phase} policy of {src}, steered by the "
               + (f"refit critic ({args.refit} updates)" if args.refit else
                  f"{args.phase} critic of {args.run}"))

@@ -18,7 +18,7 @@ offline phases do read may change too, each as its whole run would have it:
                            evaluations change, and the branch evaluates them again under the clip.
     --refit-critic N --set critic_ensemble=10 --set critic_layer_norm=true
                            a critic of other settings (CRITIC_FIELDS): a fresh value head trained N
-                           critic-only updates on D_off (tools.airpods_critic_check.refit_critic)
+                           critic-only updates on D_off (train.refit_critic)
                            replaces the offline checkpoints' critic before the online phase.  IQL's
                            critic does not read the actor, so with N = N_off it is the critic such
                            a run trains, up to its batch stream; the offline actor stays SRC's,
@@ -37,19 +37,18 @@ import torch
 
 from baselines import BASELINES
 from checkpoints import safe_load
-from config import Config, method_list
+from config import CRITIC_FIELDS, Config, method_list
 from data import Normalizer, offline_demos
-from tools.airpods_critic_check import REFIT_FIELDS, refit_critic
-from train import run_one
+from train import refit_critic, run_one
 
 ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explore_sigma",
                  "online_stop_z",
                  "online_bc_rows", "online_x1", "online_episodes", "updates_per_chunk",
                  "eval_every", "curve_episodes", "n_sync", "rollout_every", "rollout_episodes",
                  "rollout_workers", "async_rollouts", "critic_warmup_on", "critic_steps_on",
-                 "online_lr_scale", "freeze_state_embed_online", "oracle_reward_on",
+                 "online_lr_scale", "online_alpha_scale", "freeze_state_embed_online",
+                 "oracle_reward_on",
                  "disturbance_trials")
-CRITIC_FIELDS = tuple(f for f in REFIT_FIELDS if f != "online_ratio")  # with --refit-critic N
 
 
 def parse_value(field, text):
@@ -117,8 +116,7 @@ def branch(src, dst, sets, refit=0):
             shutil.copy2(p.replace("ckpt_", "policy_"), dst)
     if refit:
         demos = offline_demos(cfg)
-        agent = refit_critic(src, cfg, Normalizer.fit(demos, cfg.obs_clip), refit,
-                             {"online_ratio": 0.0}, cfg.seed)        # D_off alone
+        agent = refit_critic(cfg, Normalizer.fit(demos, cfg.obs_clip), refit, None, cfg.seed)
         for p in offline:
             q = os.path.join(dst, os.path.basename(p))
             torch.save({**safe_load(q, "checkpoint"), "head": agent.critic.state_dict(),
