@@ -350,7 +350,7 @@ def baseline_cfg(cfg):
                           rlt_beta=cfg.rlt_beta)
 
 
-# the value head's settings: train.refit_critic trains a fresh critic of other settings, screened by
+# the value head's settings: critic_refit trains a fresh critic of other settings, screened by
 # tools.airpods_critic_check --refit or started online by tools.branch_online --refit-critic
 CRITIC_FIELDS = ("tau", "gamma", "rho", "critic_hidden", "critic_layers", "critic_layer_norm",
                  "critic_dropout", "critic_action_noise", "critic_ensemble", "lr_critic",

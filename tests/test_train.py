@@ -546,14 +546,15 @@ def test_airpods_is_wired_into_the_trainer(tmp_path, monkeypatch):
     assert os.path.exists(os.path.join(run, "ckpt_flowdpg_online.pt"))
     # tools.airpods_critic_check --refit: a fresh critic of the asked settings on D_off and the D_on
     # the run kept; D_off rebuilt as train.py built it (SARM trained again gives the same labels)
+    import critic_refit
     from tools import airpods_critic_check as acc
     cfg, norm, _, _, saved = checkpoints.load_run(run, "flowdpg_online")
     sets = acc.parse_critic_sets(["critic_layer_norm=true", "critic_ensemble=3", "tau=0.9"])
     assert sets == {"critic_layer_norm": True, "critic_ensemble": 3, "tau": 0.9}
     seen = []
-    real = train.mixed_batch
-    spy = lambda off, on, *a: seen.append((len(off["r"]), on and len(on["r"]))) or real(off, on, *a)
-    monkeypatch.setattr(train, "mixed_batch", spy)
+    spy = lambda off, on, *a: seen.append((len(off["r"]), on and len(on["r"]))) or \
+        train.mixed_batch(off, on, *a)
+    monkeypatch.setattr(critic_refit, "mixed_batch", spy)
     head = acc.refit_head(run, cfg, norm, 3, sets)
     n_on = len(torch.load(os.path.join(run, "ckpt_flowdpg_online.pt"),
                           weights_only=True)["on_buf"]["r"])

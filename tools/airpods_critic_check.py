@@ -64,6 +64,7 @@ from airpods_env import DPOS_SCALE, STAGE_NAMES, AirPodsEnv
 from airpods_scripted import DemoNoise, draw_operator, run_demo
 from checkpoints import load_d_on, load_run
 from config import CRITIC_FIELDS, Config, flowdpg_cfg
+from critic_refit import refit_critic
 from data import (
     airpods_episode,
     chunk_episodes,
@@ -80,7 +81,6 @@ from flowdpg import (
     update_direction_cosine,
 )
 from rollouts import evaluate, make_policy, rollout
-from train import refit_critic
 
 KEYS = ("grasp_pod_R", "insert_R", "grasp_pod_L", "insert_L")  # attempt counters labelled in (a)
 HELD_OUT_SEED0 = 1_000_000  # env seeds of the held-out demonstrations: D_off uses 0 .. n_demos - 1
@@ -241,7 +241,7 @@ def parse_critic_sets(items):
 
 
 def refit_head(run, cfg, norm, n_updates, sets, seed=0):
-    """(e') train.refit_critic under the run's config with sets changed, on D_off and, where
+    """(e') critic_refit.refit_critic under the run's config with sets changed, on D_off and, where
     online_ratio > 0, the D_on that the run's online phase kept; the head in eval mode."""
     cfg = SimpleNamespace(**{**vars(cfg), **sets, "device": "cpu"})
     on = load_d_on(run, cfg) if cfg.online_ratio > 0 else None   # online_ratio=0: D_off alone

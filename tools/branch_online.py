@@ -18,7 +18,7 @@ offline phases do read may change too, each as its whole run would have it:
                            evaluations change, and the branch evaluates them again under the clip.
     --refit-critic N --set critic_ensemble=10 --set critic_layer_norm=true
                            a critic of other settings (CRITIC_FIELDS): a fresh value head trained N
-                           critic-only updates on D_off (train.refit_critic)
+                           critic-only updates on D_off (critic_refit.refit_critic)
                            replaces the offline checkpoints' critic before the online phase.  IQL's
                            critic does not read the actor, so with N = N_off it is the critic such
                            a run trains, up to its batch stream; the offline actor stays SRC's,
@@ -38,8 +38,9 @@ import torch
 from baselines import BASELINES
 from checkpoints import safe_load
 from config import CRITIC_FIELDS, Config, method_list
+from critic_refit import refit_critic
 from data import Normalizer, offline_demos
-from train import refit_critic, run_one
+from train import run_one
 
 ONLINE_FIELDS = ("n_on", "online_execute", "online_ratio", "explore_x0", "explore_sigma",
                  "online_stop_z",
