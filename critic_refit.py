@@ -8,7 +8,7 @@ import time
 import numpy as np
 import torch
 
-from config import sarm_rcfg, sub_config
+from config import iql_cfg, sarm_rcfg, sub_config
 from data import (
     chunk_episodes,
     env_spec,
@@ -42,10 +42,11 @@ def refit_critic(cfg, norm, n_updates, d_on=None, seed=0):
     torch.manual_seed(seed)
     agent = make_agent(cfg, len(norm.obs_mean), len(norm.act_low), "flowdpg")
     gen = torch.Generator().manual_seed(seed)
+    iql = iql_cfg(cfg)                  # the value head's settings, older runs' defaults filled in
     print(f"[refit] {n_updates} critic updates on D_off ({len(off['r'])} chunks)"
           + (f" and D_on ({len(d_on['r'])} chunks) at online_ratio {cfg.online_ratio}"
-             if d_on else "") + f": {cfg.critic_ensemble} critics"
-          + (", LayerNorm" if cfg.critic_layer_norm else ""), flush=True)
+             if d_on else "") + f": {iql.n_critics} critics"
+          + (", LayerNorm" if iql.layer_norm else ""), flush=True)
     t0 = time.time()
     for k in range(1, n_updates + 1):
         m = update(agent, mixed_batch(off, d_on, cfg.batch_size, cfg.online_ratio, gen), cfg, k,

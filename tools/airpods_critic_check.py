@@ -245,6 +245,8 @@ def refit_head(run, cfg, norm, n_updates, sets, seed=0):
     online_ratio > 0, the D_on that the run's online phase kept; the head in eval mode."""
     cfg = SimpleNamespace(**{**vars(cfg), **sets, "device": "cpu"})
     on = load_d_on(run, cfg) if cfg.online_ratio > 0 else None   # online_ratio=0: D_off alone
+    if sets:
+        print(f"(e') refit with {', '.join(f'{k}={v}' for k, v in sets.items())}", flush=True)
     return refit_critic(cfg, norm, n_updates, on, seed).critic.eval()
 
 

@@ -121,7 +121,7 @@ def branch(src, dst, sets, refit=0):
         for p in offline:
             q = os.path.join(dst, os.path.basename(p))
             torch.save({**safe_load(q, "checkpoint"), "head": agent.critic.state_dict(),
-                        "opt_critic": agent.opt_critic.state_dict(), "critic_refit": refit}, q)
+                        "opt_critic": agent.opt_critic.state_dict()}, q)
     lines = [line for line in open(os.path.join(src, "metrics.jsonl"))
              if line.strip() and json.loads(line)["phase"].endswith("_offline")]
     open(os.path.join(dst, "metrics.jsonl"), "w").writelines(lines)
