@@ -79,6 +79,8 @@ class Config:
                        "features)", choices=("state", "relative"))
     obs_clip: float = setting(0.0, "clip the observation z-scores to [-obs_clip, obs_clip] "
                               "(0: off)", ">= 0")
+    std_floor: float = setting(1e-2, "the floor of the observation stds the z-scores divide by (a "
+                               "dimension the demonstrations barely move)", "> 0")
     demo_noise: float = setting(1.0, "AirPods: the scripted demonstrator's noise stds times this",
                                 "> 0")
     demo_disturbed: int = setting(0, "AirPods: this many more demonstrations, each under one "

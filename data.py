@@ -217,7 +217,7 @@ STD_FLOOR = 1e-2
 @dataclass
 class Normalizer:
     """Observation mean/std and per-dimension action range from the offline data (saved with
-    checkpoints).  The std has a floor of STD_FLOOR: a dimension that barely moves in the
+    checkpoints).  The std has a floor (STD_FLOOR unless `--std-floor`): a dimension that barely moves in the
     demonstrations (the AirPods case stays level, so its quaternion's std is ~4e-4) would otherwise
     turn a small tilt at deployment into a z-score of 100 and push the policy far out of its
     training distribution.  clip > 0 also clips every z-score to [-clip, clip] (`--obs-clip`; 0:
@@ -230,10 +230,10 @@ class Normalizer:
     clip: float = 0.0
 
     @staticmethod
-    def fit(episodes, clip=0.0):
+    def fit(episodes, clip=0.0, floor=STD_FLOOR):
         obs = np.concatenate([e["obs"] for e in episodes])
         act = np.concatenate([e["actions"] for e in episodes])
-        return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, STD_FLOOR), act.min(0),
+        return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, floor), act.min(0),
                           act.max(0), float(clip))
 
     def z(self, o):                         # the z-scores before the clip

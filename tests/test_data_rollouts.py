@@ -138,6 +138,9 @@ def test_normalizer_round_trip_z_scores_and_std_floor():
     np.testing.assert_allclose(norm.obs_std[1:], STD_FLOOR)    # the floor, not 0 or 1e-4
     np.testing.assert_allclose(z[:, 1], 0.0, atol=1e-6)
     assert np.abs(z[:, 2]).max() < 0.1                         # 1e-4 wobble stays a small z-score
+    high = Normalizer.fit(eps, floor=0.5)                       # --std-floor 0.5
+    np.testing.assert_allclose(high.obs_std[1:], 0.5)
+    np.testing.assert_allclose(high.obs_std[0], norm.obs_std[0])  # std 2 stays above it
     a01 = norm.act(act)
     np.testing.assert_allclose(a01.min(0), -1.0, atol=1e-6)
     np.testing.assert_allclose(a01.max(0), 1.0, atol=1e-6)

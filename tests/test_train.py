@@ -1025,6 +1025,26 @@ def test_branch_online_takes_the_clip_and_a_refit_critic_as_their_whole_runs(tmp
     assert json.load(open(os.path.join(refit, "config.json")))["critic_ensemble"] == 4
 
 
+def test_std_floor_reaches_the_saved_normaliser_and_a_branch_refuses_it(tmp_path):
+    """--std-floor F: every saved std is at least F (the toy's observations move by less than a
+    floor of 10, so every std is the floor); it changes D_off's inputs, so tools.branch_online
+    refuses it before anything is written."""
+    from tools import branch_online
+    run = str(tmp_path / "run")
+    train.main(TINY + ["--method", "bc", "--n-on", "0", "--std-floor", "10", "--run-dir", run])
+    saved = torch.load(os.path.join(run, "policy_bc_offline.pt"), weights_only=True)
+    assert saved["config"]["std_floor"] == 10.0
+    np.testing.assert_allclose(np.asarray(saved["normalizer"]["obs_std"]), 10.0)
+    default = str(tmp_path / "default")
+    train.main(TINY + ["--method", "bc", "--n-on", "0", "--run-dir", default])
+    std = np.asarray(torch.load(os.path.join(default, "policy_bc_offline.pt"),
+                                weights_only=True)["normalizer"]["obs_std"])
+    assert std.min() >= data.STD_FLOOR and std.max() < 10.0
+    with pytest.raises(ValueError, match="only the online phase's settings"):
+        branch_online.main([run, str(tmp_path / "b"), "--set", "std_floor=1"])
+    assert not os.path.exists(tmp_path / "b")
+
+
 def test_extend_offline_equals_the_longer_run_from_the_start(tmp_path):
     """tools.extend_offline: a run trained to N_off 20 and extended to 30 has the offline policies,
     weights and evaluations of a run trained to 30 from the start; a smaller N_off is refused before
