@@ -217,12 +217,12 @@ STD_FLOOR = 1e-2
 @dataclass
 class Normalizer:
     """Observation mean/std and per-dimension action range from the offline data (saved with
-    checkpoints).  The std has a floor (STD_FLOOR unless `--std-floor`): a dimension that barely moves in the
-    demonstrations (the AirPods case stays level, so its quaternion's std is ~4e-4) would otherwise
-    turn a small tilt at deployment into a z-score of 100 and push the policy far out of its
-    training distribution.  clip > 0 also clips every z-score to [-clip, clip] (`--obs-clip`; 0:
-    off): the floor alone still gives z-scores up to ~90 when a pod tilts, which the demonstrations
-    never show (`tools/online_data_check.py` counts them; docs/experiments.md)."""
+    checkpoints).  The std has a floor (STD_FLOOR unless `--std-floor`): a dimension that barely
+    moves in the demonstrations (the AirPods case stays level, so its quaternion's std is ~4e-4)
+    would otherwise turn a small tilt at deployment into a z-score of 100 and push the policy far
+    out of its training distribution.  clip > 0 also clips every z-score to [-clip, clip]
+    (`--obs-clip`; 0: off): the floor alone still gives z-scores up to ~90 when a pod tilts, which
+    the demonstrations never show (tools/online_data_check.py counts them; docs/experiments.md)."""
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_low: np.ndarray

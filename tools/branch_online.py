@@ -117,7 +117,8 @@ def branch(src, dst, sets, refit=0):
             shutil.copy2(p.replace("ckpt_", "policy_"), dst)
     if refit:
         demos = offline_demos(cfg)
-        agent = refit_critic(cfg, Normalizer.fit(demos, cfg.obs_clip, cfg.std_floor), refit, None, cfg.seed)
+        norm = Normalizer.fit(demos, cfg.obs_clip, cfg.std_floor)
+        agent = refit_critic(cfg, norm, refit, None, cfg.seed)
         for p in offline:
             q = os.path.join(dst, os.path.basename(p))
             torch.save({**safe_load(q, "checkpoint"), "head": agent.critic.state_dict(),
