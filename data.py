@@ -236,6 +236,12 @@ class Normalizer:
         return Normalizer(obs.mean(0), np.maximum(obs.std(0) + 1e-6, floor), act.min(0),
                           act.max(0), float(clip))
 
+    @staticmethod
+    def of_run(episodes, cfg):
+        """The normaliser a run fits on D_off: its clip and std floor (train.py, and the tools that
+        must see the run's inputs)."""
+        return Normalizer.fit(episodes, cfg.obs_clip, cfg.std_floor)
+
     def z(self, o):                         # the z-scores before the clip
         return (o - self.obs_mean) / self.obs_std
 

@@ -357,7 +357,7 @@ def run_one(cfg):
         distributed.barrier()
     print(f"[data] {len(demos)} demonstrations, {sum(len(e['actions']) for e in demos)} steps, "
           f"demo success {np.mean([e['success'] for e in demos]):.0%}")
-    norm = Normalizer.fit(demos, cfg.obs_clip, cfg.std_floor)
+    norm = Normalizer.of_run(demos, cfg)
     chunks = chunk_episodes(demos, cfg.horizon, spec["time_in_obs"])
     obs_dim, act_dim = demos[0]["obs"].shape[1], demos[0]["actions"].shape[1]
 

@@ -69,7 +69,7 @@ def d_off_max_z(cfg):
     """The largest |z-score| of D_off's observations under the normaliser train.py fits on them."""
     demos = offline_demos(cfg)
     obs = np.concatenate([e["obs"] for e in demos])
-    return float(np.abs(Normalizer.fit(demos, floor=cfg.std_floor).z(obs)).max())
+    return float(np.abs(Normalizer.of_run(demos, cfg).z(obs)).max())
 
 
 def branch(src, dst, sets, refit=0):
@@ -117,8 +117,7 @@ def branch(src, dst, sets, refit=0):
             shutil.copy2(p.replace("ckpt_", "policy_"), dst)
     if refit:
         demos = offline_demos(cfg)
-        norm = Normalizer.fit(demos, cfg.obs_clip, cfg.std_floor)
-        agent = refit_critic(cfg, norm, refit, None, cfg.seed)
+        agent = refit_critic(cfg, Normalizer.of_run(demos, cfg), refit, None, cfg.seed)
         for p in offline:
             q = os.path.join(dst, os.path.basename(p))
             torch.save({**safe_load(q, "checkpoint"), "head": agent.critic.state_dict(),
